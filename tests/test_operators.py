@@ -217,3 +217,24 @@ def test_zero_area_faces_are_skipped():
     operators = CageOperators.compute(vertices, with_sliver, k=16)
     assert np.all(np.isfinite(operators.laplacian.data)) and np.all(operators.mass > 0)
     assert abs(operators.laplacian @ np.ones(61)).max() < 1e-12
+
+
+def test_a_soup_with_slivers_gets_one_zero_eigenvalue_per_triangle():
+    # 600 separate triangles, a third of them slivers: L - sigma M factors as exactly singular on the first
+    # try (cot weights of 1e6 beside masses of 1e-11); the retry's identity shift gets through, and the
+    # Rayleigh quotients report L's own eigenvalues: 0 for every component indicator.
+    rng = np.random.default_rng(0)
+    corners = rng.uniform(-1, 1, (600, 1, 3)) + 0.02 * rng.normal(size=(600, 3, 3))
+    sliver = rng.random(600) < 0.3
+    noise = 1e-7 * rng.normal(size=(sliver.sum(), 3))
+    corners[sliver, 2] = 0.5 * (corners[sliver, 0] + corners[sliver, 1]) + noise
+    vertices, faces = corners.reshape(-1, 3), np.arange(1800).reshape(-1, 3)
+    from cagenet_engine.operators import cotangent_laplacian_and_mass
+
+    laplacian, mass = cotangent_laplacian_and_mass(vertices, faces)
+    evals, evecs = generalised_eigenpairs(laplacian, mass, 16)
+    assert evals.shape == (16,) and np.abs(evals).max() < 1e-8
+    assert abs(evecs.T @ (mass[:, None] * evecs) - np.eye(16)).max() < 1e-6
+    # each eigenvector is constant on every triangle (it lies in the span of the component indicators)
+    per_face = evecs[faces]
+    assert np.abs(per_face - per_face.mean(axis=1, keepdims=True)).max() < 1e-6 * np.abs(evecs).max()
