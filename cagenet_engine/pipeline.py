@@ -45,6 +45,11 @@ DEFAULT_SKIN_CHECKPOINT = CHECKPOINT_DIR / "skin"
 DEFAULT_SEG_CHECKPOINT = CHECKPOINT_DIR / "seg"
 # Cage face budget when neither the caller nor the checkpoint's training record gives one (the paper's).
 DEFAULT_CAGE_FACES = 12000
+# What the add-on and batch apply to the raw weights unless told otherwise (the API applies nothing):
+# at most 4 bones per vertex (most game engines), weights below 0.01 cleaned away as a rigger would
+# (Blender's own bone heat also drops its weights below a few hundredths).
+RIGGING_MAX_INFLUENCES = 4
+RIGGING_PRUNE_THRESHOLD = 0.01
 
 # A bone lying entirely outside the mesh's bounding box grown by this much on every side (unit-box units,
 # i.e. 10% of the mesh's longest side) is refused: such a rig is almost always in another frame or
@@ -125,6 +130,12 @@ def _load(path: Path, allowed: tuple, what: str):
             + " or ".join(repr(cls.kind) for cls in allowed)
         )
     training = network.metadata.get("training") or {}
+    if trained_option(network.metadata, "no_cage", False):
+        raise CheckpointError(
+            f"checkpoint {path} was trained without a cage (training/train_*.py --no-cage: DiffusionNet "
+            f"on the mesh itself, the evaluation's baseline); {what} runs networks on cages: pass a "
+            "checkpoint trained without --no-cage"
+        )
     if isinstance(training, dict) and training.get("untrained"):
         warnings.warn(
             f"checkpoint {path} is labelled untrained: its weights were never fitted, so the {what} "

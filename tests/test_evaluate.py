@@ -301,3 +301,54 @@ def test_ours_runs_through_the_public_api_and_is_skipped_without_a_checkpoint(tm
         result = evaluate.run_skin_method("ours", mesh, two_bones(), options)
     assert not result.failed and result.weights.shape == (len(V), 2) and result.seconds > 0
     np.testing.assert_allclose(result.weights.sum(axis=1), 1.0, atol=1e-5)
+
+
+def test_add_on_clean_up_and_the_no_cage_baseline_run_as_methods(tmp_path):
+    pytest.importorskip("torch")
+    from cagenet_engine.pipeline import RIGGING_MAX_INFLUENCES, RIGGING_PRUNE_THRESHOLD
+    from training import model
+
+    V, F = closed_tube()
+    mesh = augment.WildMesh.from_arrays(V, F)
+    bones = two_bones()
+    label = {"training": {"untrained": True, "note": "test only: plumbing, not skinning"}}
+    model.export_checkpoint(model.SkinNet(k=8), tmp_path / "skin", label)
+    options = {
+        "skin_checkpoint": tmp_path / "skin",
+        "skin_options": {"cage_faces": 500},
+        "bbw_timeout": 1,
+        "nocage_skin_checkpoint": tmp_path / "missing",
+    }
+    with pytest.warns(UserWarning):
+        raw = evaluate.run_skin_method("ours", mesh, bones, options).weights
+        cleaned = evaluate.run_skin_method("ours_addon", mesh, bones, options).weights
+    assert ((cleaned > 0).sum(axis=1) <= RIGGING_MAX_INFLUENCES).all()
+    assert cleaned[cleaned > 0].min() >= RIGGING_PRUNE_THRESHOLD
+    np.testing.assert_allclose(cleaned.sum(axis=1), 1.0, atol=1e-5)
+    assert np.abs(cleaned - raw).max() > 0 or raw[raw > 0].min() >= RIGGING_PRUNE_THRESHOLD
+
+    with pytest.raises(evaluate.MethodUnavailable, match="--no-cage"):
+        evaluate.run_skin_method("nocage", mesh, bones, options)
+    nocage_label = {"training": {"untrained": True, "hyper_parameters": {"no_cage": True}}}
+    model.export_checkpoint(model.SkinNet(k=8), tmp_path / "nocage_skin", nocage_label)
+    options["nocage_skin_checkpoint"] = tmp_path / "nocage_skin"
+    result = evaluate.run_skin_method("nocage", mesh, bones, options)
+    assert not result.failed and result.weights.shape == (len(V), 2)
+    assert result.info["zero_eigenvalues"] == 1  # one closed tube: one component
+    with pytest.raises(ValueError, match="trained with a cage"):
+        options["nocage_skin_checkpoint"] = tmp_path / "skin"
+        evaluate.run_skin_method("nocage", mesh, bones, options)
+
+
+def test_segmentation_tables_keep_the_methods_apart_and_the_target_reads_ours_only():
+    rows = [
+        {"character": "a/x.glb", "variant": v, "method": m, "accuracy": acc, "failed": False}
+        for v in evaluate.SEG_VARIANTS
+        for m, acc in (("ours", 0.8), ("nocage", 0.3))
+    ]
+    table = evaluate.segmentation_table(rows)
+    assert "| Cage Skin (ours) | soup | 1 | 0 | 80.0 |" in table
+    assert "| DiffusionNet without cage | soup | 1 | 0 | 30.0 |" in table
+    assert "| x | 80.0 | 80.0 | 80.0 | 30.0 | 30.0 | 30.0 |" in table
+    targets = evaluate.targets_section([], rows)
+    assert "clean 80.0%; soup 80.0%; soup_flipped 80.0%" in targets

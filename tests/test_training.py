@@ -427,3 +427,65 @@ def test_shipped_checkpoints_carry_their_training_record_and_load_without_torch(
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+# ---------------------------------------------------------------------------------------------------
+# the no-cage baseline (DiffusionNet on the mesh itself)
+
+
+def test_mesh_surface_drops_unreferenced_vertices_and_maps_them_to_the_nearest_used_one():
+    from training.baselines import mesh_surface
+
+    vertices = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 5], [0.9, 0.1, 0.0], [0, 0, 1]], float)
+    faces = np.array([[0, 1, 2], [0, 2, 5]])
+    surface_vertices, surface_faces, surface_index = mesh_surface(vertices, faces)
+    assert len(surface_vertices) == 4 and surface_faces.max() == 3
+    np.testing.assert_array_equal(surface_vertices[surface_faces], vertices[faces])
+    np.testing.assert_array_equal(surface_index, [0, 1, 2, 3, 1, 3])  # (0,0,5) is nearest to (0,0,1)
+
+
+def test_no_cage_baseline_trains_on_the_mesh_and_only_the_evaluation_takes_its_checkpoint(cache, tmp_path):
+    from cagenet_engine import CheckpointError, skin_weights
+    from training import baselines, train_seg, train_skin
+    from training.data import augment
+    from training.data.character import load_character
+
+    base = ["--data-dir", str(cache["data"]), "--split", str(cache["split"])]
+    base += ["--cache-dir", str(cache["pre"]), "--posed-variants", "1", "--epochs", "1", "--no-cage", *TINY]
+    with pytest.raises(ValueError, match="--ship with --no-cage"):
+        train_skin.main([*base, "--work-dir", str(tmp_path / "refused"), "--ship"])
+    work = tmp_path / "skin_nocage"
+    train_skin.main([*base, "--work-dir", str(work), "--vertices-per-step", "256"])
+    metadata = json.loads((work / "skin.json").read_text())
+    assert metadata["training"]["hyper_parameters"]["no_cage"] is True
+    assert metadata["metrics"]["numpy_parity"]["max_abs_weight_difference"] < 1e-5
+    samples = sorted((cache["pre"] / "samples").glob("skin_nocage_*.npz"))
+    assert len(samples) == 5  # 2 training characters x (rest + 1 posed wild) + 1 validation rest pose
+    record = json.loads(str(np.load(samples[0])["record_json"]))
+    assert record["mvc_path"] is None and record["surface"] == "mesh"
+    assert not list((cache["pre"] / "samples").glob("skin_nocage_*.mvc.npy"))
+
+    character = load_character(sorted(cache["data"].glob("*.npz"))[-1])
+    skeleton, _ = character.skeleton(deform_only=True)
+    mesh = augment.WildMesh.from_character(character)
+    with pytest.raises(CheckpointError, match="without a cage"):
+        skin_weights(mesh.vertices, mesh.faces, skeleton, checkpoint=work / "skin", cage_faces=300)
+    clean = baselines.diffusionnet_nocage_weights(mesh.vertices, mesh.faces, skeleton, work / "skin")
+    assert not clean.failed and clean.weights.shape == (len(mesh.vertices), skeleton.n_bones)
+    np.testing.assert_allclose(clean.weights.sum(axis=1), 1.0, atol=1e-6)
+    soup = augment.triangle_soup(mesh)
+    souped = baselines.diffusionnet_nocage_weights(soup.vertices, soup.faces, skeleton, work / "skin")
+    # one zero eigenvalue per triangle of the soup: every one of the k = 24 eigenpairs is zero
+    assert not souped.failed and souped.info["zero_eigenvalues"] == 24
+    assert clean.info["zero_eigenvalues"] < 24
+    with pytest.raises(ValueError, match="--no-cage"):
+        baselines.diffusionnet_nocage_weights(mesh.vertices, mesh.faces, skeleton, tmp_path / "missing")
+
+    seg_work = tmp_path / "seg_nocage"
+    train_seg.main([*base, "--work-dir", str(seg_work), "--faces-per-step", "512"])
+    seg_metadata = json.loads((seg_work / "seg.json").read_text())
+    assert seg_metadata["training"]["data"]["train_samples"] == 4  # no cage offsets: one sample per mesh
+    labels = baselines.diffusionnet_nocage_face_labels(mesh.vertices, mesh.faces, seg_work / "seg")
+    assert labels.shape == (len(mesh.faces),) and labels.min() >= 0 and labels.max() < 8
+    with pytest.raises(ValueError, match="'seg' network trained with a cage|needs a seg"):
+        baselines.diffusionnet_nocage_face_labels(mesh.vertices, mesh.faces, work / "skin")

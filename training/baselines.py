@@ -437,3 +437,130 @@ def bbw_weights(
     normalised = np.divide(surface, totals, out=np.zeros_like(surface), where=totals > 0)
     weights[:, deforming] = normalised[welded_index]
     return BaselineResult(weights, seconds, not (totals > 0).any(), warnings, info)
+
+
+# ------------------------------------------------------------------------ DiffusionNet without a cage
+
+NOCAGE_CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
+
+
+def _nocage_network(checkpoint, kinds):
+    """The numpy network of a ``--no-cage`` checkpoint (ValueError if it is missing or a cage one)."""
+    from cagenet_engine.checkpoint import CheckpointError
+    from cagenet_engine.network import load_network
+    from cagenet_engine.pipeline import trained_option
+
+    try:
+        network = load_network(checkpoint)
+    except (CheckpointError, OSError) as error:
+        raise ValueError(
+            f"no-cage checkpoint {checkpoint}: {error}; train it with training/train_skin.py --no-cage "
+            "(or train_seg.py --no-cage) and pass <work-dir>/skin or <work-dir>/seg"
+        ) from error
+    if network.kind not in kinds or not trained_option(network.metadata, "no_cage", False):
+        raise ValueError(
+            f"checkpoint {checkpoint} is a {network.kind!r} network trained "
+            f"{'without' if trained_option(network.metadata, 'no_cage', False) else 'with'} a cage; "
+            f"this baseline needs a {' or '.join(kinds)} checkpoint from --no-cage"
+        )
+    return network
+
+
+def mesh_surface(vertices, faces):
+    """The surface a no-cage network runs on: the mesh without the vertices that no face uses.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+    faces : (m, 3) int64
+
+    Returns
+    -------
+    surface_vertices : (s, 3) float64, the vertices some face uses
+    surface_faces : (m, 3) int64 into surface_vertices
+    surface_index : (n,) int64, for every mesh vertex the surface vertex whose output it takes: itself, or
+        for an unreferenced vertex (the Laplacian has nothing to say about it) the nearest used vertex.
+    """
+    from scipy.spatial import cKDTree
+
+    used = np.zeros(len(vertices), dtype=bool)
+    used[faces.ravel()] = True
+    used_ids = np.flatnonzero(used)
+    compact = np.full(len(vertices), -1, dtype=np.int64)
+    compact[used_ids] = np.arange(len(used_ids))
+    surface_index = compact.copy()
+    if not used.all():
+        _, nearest = cKDTree(vertices[used_ids]).query(vertices[~used])
+        surface_index[~used] = nearest
+    return vertices[used_ids], compact[faces], surface_index
+
+
+def _mesh_operators(vertices, faces, k):
+    """`CageOperators` of the mesh itself (the surface the no-cage network was trained on)."""
+    from cagenet_engine import CageOperators
+
+    return CageOperators.compute(vertices, faces, k=k)
+
+
+def diffusionnet_nocage_weights(vertices, faces, skeleton, checkpoint):
+    """Skinning weights of the paper's baseline: DiffusionNet run on the mesh itself, without a cage.
+
+    The network (`training/train_skin.py --no-cage`) is the skeleton-agnostic SkinNet with the engine's
+    own features (HKS, volumetric bone distance, bone-relative pair features), all computed on the given
+    mesh: its Laplacian, its eigenbasis and its voxelised interior (`mesh_surface`: vertices no face uses
+    take the output of the nearest used vertex). On a soup every triangle is its own
+    component, so the first eigenpairs are all zero (one per component) and diffusion cannot cross a
+    triangle: that is what the cage buys.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64, in the unit box (the frame the network was trained in)
+    faces : (m, 3) int
+    skeleton : cagenet_engine.Skeleton, the bones to weight (all of them deform)
+    checkpoint : path 'NAME' of NAME.npz + NAME.json from --no-cage
+
+    Returns
+    -------
+    BaselineResult with (n, B) softmax weights; `failed` (zero weights) when the operators or the voxel
+    interior cannot be built on this mesh, with the error in `messages`. `info` holds the number of zero
+    eigenvalues (below 1e-6) of the mesh Laplacian.
+    """
+    from cagenet_engine import network as engine_network
+    from cagenet_engine import volumetric_bone_distance
+    from cagenet_engine.pipeline import softmax_rows, trained_option
+
+    vertices = _check_points(vertices)
+    faces = _check_faces(faces, len(vertices))
+    net = _nocage_network(checkpoint, ("skin",))
+    resolution = int(trained_option(net.metadata, "bone_distance_resolution", 64))
+    start = time.perf_counter()
+    try:
+        surface_vertices, surface_faces, surface_index = mesh_surface(vertices, faces)
+        operators = _mesh_operators(surface_vertices, surface_faces, net.k)
+        distance = volumetric_bone_distance(surface_vertices, surface_faces, skeleton, resolution=resolution)
+        vertex_features, pair_features = engine_network.skin_features(
+            operators, surface_vertices, skeleton, distance
+        )
+        weights = softmax_rows(net(operators, vertex_features, pair_features))[surface_index]
+    except (ValueError, RuntimeError, MemoryError, ArithmeticError) as error:
+        empty = np.zeros((len(vertices), skeleton.n_bones))
+        return BaselineResult(empty, time.perf_counter() - start, True, [repr(error)])
+    info = {"zero_eigenvalues": int((operators.evals < 1e-6).sum())}
+    return BaselineResult(weights.astype(np.float64), time.perf_counter() - start, False, info=info)
+
+
+def diffusionnet_nocage_face_labels(vertices, faces, checkpoint):
+    """(m,) int64 face labels of the no-cage segmentation baseline (`train_seg.py --no-cage`).
+
+    HKS of the mesh's own eigenpairs, SegNet on the mesh vertices, face logits = mean of its corners'.
+    Raises ValueError (bad mesh or checkpoint) or the operators' error on a mesh they cannot handle.
+    """
+    from cagenet_engine import network as engine_network
+
+    vertices = _check_points(vertices)
+    faces = _check_faces(faces, len(vertices))
+    net = _nocage_network(checkpoint, ("seg",))
+    surface_vertices, surface_faces, _ = mesh_surface(vertices, faces)
+    operators = _mesh_operators(surface_vertices, surface_faces, net.k)
+    logits = net(operators, engine_network.segmentation_features(operators))
+    return logits[surface_faces].mean(axis=1).argmax(axis=1).astype(np.int64)

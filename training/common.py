@@ -487,8 +487,8 @@ class CageSampleDataset(Dataset):
 
     Items are dicts: ``record`` (the preprocess record), ``arrays`` (the sample's numpy arrays, P rows
     excluded), ``tensors`` (float/int torch tensors of the arrays on `device`), ``operators`` and ``mvc``,
-    a read-only memory map (r, c) float32 of P's rows, so a step reads only the rows it uses. Everything
-    but ``mvc`` is kept in memory after first use.
+    a read-only memory map (r, c) float32 of P's rows, so a step reads only the rows it uses (None for a
+    no-cage sample; `mesh_logits` handles both). Everything but ``mvc`` is kept in memory after first use.
     """
 
     def __init__(self, groups, *, seed, device, operators_to_torch, k, cache_dir):
@@ -543,7 +543,29 @@ class CageSampleDataset(Dataset):
                 "operators": self.operators_to_torch(operators, self.device),
             }
             self._loaded[record["path"]] = cached
-        return dict(cached, mvc=np.load(record["mvc_path"], mmap_mode="r"))
+        mvc = np.load(record["mvc_path"], mmap_mode="r") if record.get("mvc_path") else None
+        return dict(cached, mvc=mvc)
+
+
+def mesh_logits(sample: dict, take: np.ndarray, cage_logits: torch.Tensor) -> torch.Tensor:
+    """(len(take), C) logits at the sample's rows `take` (indices into its stored rows).
+
+    A cage sample maps the cage logits with those rows of P; a no-cage sample (``mvc`` None, the
+    network ran on the mesh itself) takes the logits of the row vertices.
+    """
+    if sample["mvc"] is None:
+        arrays = sample["arrays"]
+        vertices = arrays["surface_index"][arrays["rows"][take]]
+        return cage_logits[torch.as_tensor(vertices, device=cage_logits.device)]
+    return rows_to_tensor(sample["mvc"], take, cage_logits.device) @ cage_logits
+
+
+def mesh_logits_numpy(sample: dict, cage_logits: np.ndarray) -> np.ndarray:
+    """(r, C) float64 logits at all of the sample's stored rows (numpy twin of `mesh_logits`)."""
+    cage_logits = np.asarray(cage_logits, dtype=np.float64)
+    if sample["mvc"] is None:
+        return cage_logits[sample["arrays"]["surface_index"][sample["arrays"]["rows"]]]
+    return np.asarray(sample["mvc"], dtype=np.float64) @ cage_logits
 
 
 def rows_to_tensor(mvc: np.ndarray, rows: np.ndarray, device: torch.device) -> torch.Tensor:
@@ -584,11 +606,19 @@ def add_common_arguments(parser: argparse.ArgumentParser, *, task: str, defaults
         default=REPO_ROOT / "training" / "split.json",
         help="train/validation/test split (default %(default)s)",
     )
+    parser.set_defaults(task=task)
     parser.add_argument(
         "--work-dir",
         type=Path,
-        default=DEFAULT_WORK_DIR / task,
-        help="logs, curves, resume state and the exported checkpoint (default %(default)s)",
+        default=None,
+        help=f"logs, curves, resume state and the exported checkpoint (default {DEFAULT_WORK_DIR / task}, "
+        f"with --no-cage {DEFAULT_WORK_DIR / (task + '_nocage')})",
+    )
+    parser.add_argument(
+        "--no-cage",
+        action="store_true",
+        help="the paper's baseline: DiffusionNet on the (wild) mesh itself, no cage and no MVC; its "
+        "checkpoint is for training/evaluate.py (method nocage), not for the add-on",
     )
     parser.add_argument(
         "--cache-dir",
@@ -652,6 +682,13 @@ def add_common_arguments(parser: argparse.ArgumentParser, *, task: str, defaults
 
 def resolve_config(args: argparse.Namespace, *, defaults: dict, paper: dict) -> dict:
     """All options as a plain dict: explicit values, else the --paper or the default preset."""
+    if args.work_dir is None:
+        args.work_dir = DEFAULT_WORK_DIR / (args.task + ("_nocage" if args.no_cage else ""))
+    if args.no_cage and args.ship:
+        raise ValueError(
+            "--ship with --no-cage: the no-cage network is the evaluation's baseline and the engine runs "
+            "networks on cages; drop --ship (training/evaluate.py reads <work-dir>/" + args.task + ".npz)"
+        )
     config = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
     preset = paper if args.paper else defaults
     for name, value in preset.items():

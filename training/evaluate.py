@@ -14,10 +14,14 @@ imported ("clean": seams split, parts separate, as a user has it) and in three w
 "soup_flipped" (soup with a random half of the faces reversed) and "soup_jitter" (soup with Gaussian vertex
 noise, sigma 0.002 of the unit box). Ground truth follows every variant vertex to its source vertex.
 
-Skinning methods (`SKIN_METHODS`): "ours" (`cagenet_engine.skin_weights` with the shipped checkpoint);
-"bone_heat" (Blender's Automatic Weights on the mesh as given); "bone_heat_merged" (Merge by Distance at
-Blender's default 1e-4 first, what a user tries next); "nearest_bone"; "bbw" (libigl, where TetGen can mesh
-the interior). Every method gets the deform bones only (the bones that carry ground-truth weight).
+Skinning methods (`SKIN_METHODS`): "ours" (`cagenet_engine.skin_weights` with the shipped checkpoint, raw
+softmax weights); "ours_addon" (the same with the add-on's default clean-up: at most 4 bones per vertex,
+weights below 0.01 dropped, `RIGGING_MAX_INFLUENCES` / `RIGGING_PRUNE_THRESHOLD`); "bone_heat" (Blender's
+Automatic Weights on the mesh as given); "bone_heat_merged" (Merge by Distance at Blender's default 1e-4
+first, what a user tries next); "nearest_bone"; "nocage" (the paper's baseline: DiffusionNet trained and run
+on the mesh itself, no cage: `train_skin.py --no-cage`, `training.baselines.diffusionnet_nocage_weights`);
+"bbw" (libigl, where TetGen can mesh the interior). Every method gets the deform bones only (the bones that
+carry ground-truth weight).
 
 Metrics per row (one character, one variant, one method), in unit-box units (the cache stores unit-box
 coordinates): RigNet's L1, precision, recall and F1 of influential bones (> 1e-4)
@@ -28,8 +32,9 @@ TetGen refusing or crashing, an exception). A failed method's weights are scored
 unweighted vertices have L1 1 against their ground truth, and, as Blender's Armature modifier does, they stay
 at their rest position in the LBS frames.
 
-Segmentation (skipped with `--no-seg`): face accuracy of `cagenet_engine.segment` on the humanoid test
-characters, clean, souped, and souped with half the faces flipped (the paper's "souped" set); faces are
+Segmentation (skipped with `--no-seg`): face accuracy of `cagenet_engine.segment` ("ours") and of the
+no-cage DiffusionNet ("nocage", `train_seg.py --no-cage`) on the humanoid test characters, clean, souped,
+and souped with half the faces flipped (the paper's "souped" set); faces are
 labelled by CageNet's rule (mean of the three vertices' logits), ground-truth faces by the label two or
 three of their corners share.
 
@@ -79,17 +84,23 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CACHE = Path(os.environ.get("CAGENET_CHARACTER_CACHE", REPO_ROOT / "out" / "characters"))
 DEFAULT_SPLIT = REPO_ROOT / "training" / "split.json"
 DEFAULT_OUT = REPO_ROOT / "out" / "evaluation"
+# the no-cage baselines' checkpoints (train_*.py --no-cage, copied here from out/training/*_nocage/)
+DEFAULT_NOCAGE_SKIN = baselines.NOCAGE_CHECKPOINT_DIR / "nocage_skin"
+DEFAULT_NOCAGE_SEG = baselines.NOCAGE_CHECKPOINT_DIR / "nocage_seg"
 RESULTS_DIR = REPO_ROOT / "docs" / "results"
 
 VARIANTS = ("clean", "soup", "soup_flipped", "soup_jitter")
-SKIN_METHODS = ("ours", "bone_heat", "bone_heat_merged", "nearest_bone", "bbw")
+SKIN_METHODS = ("ours", "ours_addon", "bone_heat", "bone_heat_merged", "nearest_bone", "nocage", "bbw")
+SEG_METHODS = ("ours", "nocage")
 SEG_VARIANTS = ("clean", "soup", "soup_flipped")  # the paper's souped test set flips half the faces
 JITTER_SIGMA = 0.002  # unit-box units
 METHOD_LABELS = {
     "ours": "Cage Skin (ours)",
+    "ours_addon": "Cage Skin, add-on clean-up (4 bones, < 0.01 dropped)",
     "bone_heat": "Automatic Weights, as given",
     "bone_heat_merged": "Automatic Weights after Merge by Distance",
     "nearest_bone": "Nearest bone",
+    "nocage": "DiffusionNet without cage",
     "bbw": "BBW (libigl + TetGen)",
 }
 
@@ -163,14 +174,22 @@ def run_skin_method(method, mesh, skeleton, options):
         return baselines.nearest_bone_weights(mesh.vertices, skeleton)
     if method == "bbw":
         return baselines.bbw_weights(mesh.vertices, mesh.faces, skeleton, timeout=options["bbw_timeout"])
-    if method == "ours":
+    if method == "nocage":
+        checkpoint = Path(str(options["nocage_skin_checkpoint"]))
+        if not checkpoint.with_suffix(".npz").is_file():
+            raise MethodUnavailable(f"no no-cage checkpoint at {checkpoint}.npz (train_skin.py --no-cage)")
+        return baselines.diffusionnet_nocage_weights(mesh.vertices, mesh.faces, skeleton, checkpoint)
+    if method in ("ours", "ours_addon"):
         from cagenet_engine import CheckpointError, skin_weights
+        from cagenet_engine.pipeline import RIGGING_MAX_INFLUENCES, RIGGING_PRUNE_THRESHOLD
 
         kwargs = {
             "part_ids": mesh.part_ids,
             "checkpoint": options["skin_checkpoint"],
             **options["skin_options"],
         }
+        if method == "ours_addon":
+            kwargs.update(max_influences=RIGGING_MAX_INFLUENCES, prune_threshold=RIGGING_PRUNE_THRESHOLD)
         start = time.perf_counter()
         try:
             weights = skin_weights(mesh.vertices, mesh.faces, skeleton, **kwargs)
@@ -244,6 +263,7 @@ def evaluate_skinning(characters, split, args):
         "skin_checkpoint": args.skin_checkpoint,
         "skin_options": args.skin_options,
         "bbw_timeout": args.bbw_timeout,
+        "nocage_skin_checkpoint": args.nocage_skin_checkpoint,
     }
     for relative_path, cache_file in characters:
         character = load_character(cache_file)
@@ -294,7 +314,8 @@ def evaluate_skinning(characters, split, args):
 
 
 def evaluate_segmentation(characters, split, args):
-    """Face accuracy of `cagenet_engine.segment` on humanoid test characters, clean and souped."""
+    """Face accuracy of `cagenet_engine.segment` and of the no-cage baseline on humanoid test characters,
+    clean and souped."""
     from cagenet_engine import CheckpointError, segment
     from cagenet_engine.pipeline import face_labels as predicted_face_labels
     from training.data.seglabels import character_labels
@@ -303,6 +324,11 @@ def evaluate_segmentation(characters, split, args):
     path = args.out / "segmentation.jsonl"
     done = {(r["character"], r["variant"], r["method"]) for r in _read_rows(path)}
     humanoids = set(split.get("humanoid", []))
+    methods = list(args.seg_methods)
+    nocage_checkpoint = Path(str(args.nocage_seg_checkpoint))
+    if "nocage" in methods and not nocage_checkpoint.with_suffix(".npz").is_file():
+        print(f"segmentation (nocage): not run (no {nocage_checkpoint}.npz; train_seg.py --no-cage)")
+        methods.remove("nocage")
     for relative_path, cache_file in characters:
         if relative_path not in humanoids:
             continue
@@ -314,45 +340,51 @@ def evaluate_segmentation(characters, split, args):
         target = target_face_labels(labels.vertex_labels, character.faces)
         for variant in SEG_VARIANTS:
             mesh = make_variant(character, variant, variant_rng(relative_path, variant, args.seed))
-            key = (relative_path, variant, "ours")
-            if key in done:
-                continue
-            start = time.perf_counter()
-            row = {
-                "character": relative_path,
-                "variant": variant,
-                "method": "ours",
-                "n_faces": int(len(mesh.faces)),
-            }
-            try:
-                _, info = segment(
-                    mesh.vertices,
-                    mesh.faces,
-                    part_ids=mesh.part_ids,
-                    checkpoint=args.seg_checkpoint,
-                    return_info=True,
-                    **args.seg_options,
+            for method in methods:
+                if (relative_path, variant, method) in done:
+                    continue
+                start = time.perf_counter()
+                row = {
+                    "character": relative_path,
+                    "variant": variant,
+                    "method": method,
+                    "n_faces": int(len(mesh.faces)),
+                }
+                try:
+                    if method == "ours":
+                        _, info = segment(
+                            mesh.vertices,
+                            mesh.faces,
+                            part_ids=mesh.part_ids,
+                            checkpoint=args.seg_checkpoint,
+                            return_info=True,
+                            **args.seg_options,
+                        )
+                        faces = predicted_face_labels(mesh.faces, info["vertex_logits"])
+                    else:
+                        faces = baselines.diffusionnet_nocage_face_labels(
+                            mesh.vertices, mesh.faces, nocage_checkpoint
+                        )
+                    row.update(
+                        failed=False, accuracy=metrics.segmentation_accuracy(faces, target[mesh.source_face])
+                    )
+                    if variant == "clean" and method == "ours":
+                        (args.out / "weights").mkdir(exist_ok=True)
+                        labels_path = args.out / "weights" / f"{Path(relative_path).stem}-seg.npz"
+                        np.savez_compressed(labels_path, predicted=faces, target=target)
+                except CheckpointError as error:
+                    print(f"segmentation ({method}): not run ({error})")
+                    methods.remove(method)
+                    continue
+                except (ValueError, RuntimeError, MemoryError, ArithmeticError) as error:
+                    row.update(failed=True, accuracy=0.0, messages=[repr(error)[:300]])
+                row["seconds"] = time.perf_counter() - start
+                _append_row(path, row)
+                print(
+                    f"{relative_path} {variant} segmentation {method} accuracy {row['accuracy']:.3f} "
+                    f"({row['seconds']:.1f}s)",
+                    flush=True,
                 )
-                faces = predicted_face_labels(mesh.faces, info["vertex_logits"])
-                row.update(
-                    failed=False, accuracy=metrics.segmentation_accuracy(faces, target[mesh.source_face])
-                )
-                if variant == "clean":
-                    (args.out / "weights").mkdir(exist_ok=True)
-                    labels_path = args.out / "weights" / f"{Path(relative_path).stem}-seg.npz"
-                    np.savez_compressed(labels_path, predicted=faces, target=target)
-            except CheckpointError as error:
-                print(f"segmentation: not run ({error})")
-                return _read_rows(path)
-            except (ValueError, RuntimeError, MemoryError) as error:
-                row.update(failed=True, accuracy=0.0, messages=[repr(error)[:300]])
-            row["seconds"] = time.perf_counter() - start
-            _append_row(path, row)
-            print(
-                f"{relative_path} {variant} segmentation accuracy {row['accuracy']:.3f} "
-                f"({row['seconds']:.1f}s)",
-                flush=True,
-            )
     return _read_rows(path)
 
 
@@ -565,15 +597,21 @@ def targets_section(skin_rows, seg_rows):
         f"| ours leaves no vertex unweighted | largest unweighted fraction over {len(ours)} rows: "
         f"{_fmt(worst, 4)} | {verdict(ok)} |"
     )
-    f1 = {v: summarise(skin_rows, "ours", v)["f1"] for v in VARIANTS}
-    measured = {v: x for v, x in f1.items() if not math.isnan(x)}
-    ok = None if not measured else all(x >= 0.90 for x in measured.values())
-    lines.append(
-        "| F1 >= 90 | "
-        + ("; ".join(f"{v} {_fmt(x, percent=True)}" for v, x in measured.items()) or "-")
-        + f" | {verdict(ok)} |"
-    )
-    accuracy = {v: _mean([r["accuracy"] for r in seg_rows if r["variant"] == v]) for v in SEG_VARIANTS}
+    for method, what in (("ours", "raw weights"), ("ours_addon", "with the add-on's clean-up")):
+        f1 = {v: summarise(skin_rows, method, v)["f1"] for v in VARIANTS}
+        measured = {v: x for v, x in f1.items() if not math.isnan(x)}
+        if method == "ours_addon" and not measured:
+            continue
+        ok = None if not measured else all(x >= 0.90 for x in measured.values())
+        lines.append(
+            f"| F1 >= 90 ({what}) | "
+            + ("; ".join(f"{v} {_fmt(x, percent=True)}" for v, x in measured.items()) or "-")
+            + f" | {verdict(ok)} |"
+        )
+    accuracy = {
+        v: _mean([r["accuracy"] for r in seg_rows if r["variant"] == v and r["method"] == "ours"])
+        for v in SEG_VARIANTS
+    }
     measured = {v: x for v, x in accuracy.items() if not math.isnan(x)}
     ok = None if not measured else all(x >= 0.90 for x in measured.values())
     lines.append(
@@ -584,8 +622,11 @@ def targets_section(skin_rows, seg_rows):
     return "\n".join(lines)
 
 
-def training_table(skin_checkpoint=None, seg_checkpoint=None):
-    """Markdown: how the evaluated checkpoints were trained, from their own metadata ("training")."""
+def training_table(skin_checkpoint=None, seg_checkpoint=None, nocage_checkpoints=()):
+    """Markdown: how the evaluated checkpoints were trained, from their own metadata ("training").
+
+    `nocage_checkpoints`: (name, path) of the no-cage baselines, listed when their files exist.
+    """
     from cagenet_engine import CheckpointError, load_checkpoint
     from cagenet_engine.pipeline import DEFAULT_SEG_CHECKPOINT, DEFAULT_SKIN_CHECKPOINT
 
@@ -596,9 +637,11 @@ def training_table(skin_checkpoint=None, seg_checkpoint=None):
         "| training characters / meshes | hardware | validation |",
         "|---|---|---|---|---|---|---|---|",
     ]
+    present = [(n, c) for n, c in nocage_checkpoints if Path(str(c)).with_suffix(".npz").is_file()]
     for name, checkpoint in (
         ("skin", skin_checkpoint or DEFAULT_SKIN_CHECKPOINT),
         ("seg", seg_checkpoint or DEFAULT_SEG_CHECKPOINT),
+        *present,
     ):
         try:
             _, metadata = load_checkpoint(checkpoint)
@@ -635,26 +678,25 @@ def segmentation_table(rows):
         "| method | variant | chars | failed | accuracy % |",
         "|---|---|---|---|---|",
     ]
-    for variant in SEG_VARIANTS:
-        chosen = [r for r in rows if r["variant"] == variant]
-        if chosen:
-            lines.append(
-                f"| Cage Skin (ours) | {variant} | {len(chosen)} | {sum(r['failed'] for r in chosen)} | "
-                f"{_fmt(_mean([r['accuracy'] for r in chosen]), percent=True)} |"
-            )
-    lines += ["", "| character | " + " | ".join(SEG_VARIANTS) + " |", "|---|" + "---|" * len(SEG_VARIANTS)]
+    methods = [m for m in SEG_METHODS if any(r["method"] == m for r in rows)]
+    for method in methods:
+        for variant in SEG_VARIANTS:
+            chosen = [r for r in rows if r["variant"] == variant and r["method"] == method]
+            if chosen:
+                lines.append(
+                    f"| {METHOD_LABELS[method]} | {variant} | {len(chosen)} | "
+                    f"{sum(r['failed'] for r in chosen)} | "
+                    f"{_fmt(_mean([r['accuracy'] for r in chosen]), percent=True)} |"
+                )
+    columns = [(m, v) for m in methods for v in SEG_VARIANTS]
+    lines += [
+        "",
+        "| character | " + " | ".join(f"{METHOD_LABELS[m]}: {v}" for m, v in columns) + " |",
+        "|---|" + "---|" * len(columns),
+    ]
+    accuracy = {(r["character"], r["method"], r["variant"]): r["accuracy"] for r in rows}
     for character in sorted({r["character"] for r in rows}):
-        cells = [
-            next(
-                (
-                    _fmt(r["accuracy"], percent=True)
-                    for r in rows
-                    if r["character"] == character and r["variant"] == v
-                ),
-                "-",
-            )
-            for v in SEG_VARIANTS
-        ]
+        cells = [_fmt(accuracy.get((character, m, v)), percent=True) for m, v in columns]
         lines.append(f"| {Path(character).stem} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -860,6 +902,13 @@ def build_parser():
     parser.add_argument("--skin-checkpoint", default=None, help="skin checkpoint NAME (default: shipped)")
     parser.add_argument("--seg-checkpoint", default=None, help="seg checkpoint NAME (default: shipped)")
     parser.add_argument(
+        "--nocage-skin-checkpoint", default=DEFAULT_NOCAGE_SKIN, help="no-cage skin NAME (%(default)s)"
+    )
+    parser.add_argument(
+        "--nocage-seg-checkpoint", default=DEFAULT_NOCAGE_SEG, help="no-cage seg NAME (%(default)s)"
+    )
+    parser.add_argument("--seg-methods", default=",".join(SEG_METHODS), help="comma-separated seg methods")
+    parser.add_argument(
         "--cage-faces",
         type=int,
         default=0,
@@ -884,9 +933,11 @@ def main(argv=None):
     args = build_parser().parse_args(argv)
     args.methods = [m for m in args.methods.split(",") if m]
     args.variants = [v for v in args.variants.split(",") if v]
+    args.seg_methods = [m for m in args.seg_methods.split(",") if m]
     for name, chosen, allowed in (
         ("method", args.methods, SKIN_METHODS),
         ("variant", args.variants, VARIANTS),
+        ("segmentation method", args.seg_methods, SEG_METHODS),
     ):
         bad = [c for c in chosen if c not in allowed]
         if bad:
@@ -911,7 +962,11 @@ def main(argv=None):
         skinning_tables(skin_rows, unavailable),
         group_table(skin_rows),
         segmentation_table(seg_rows),
-        training_table(args.skin_checkpoint, args.seg_checkpoint),
+        training_table(
+            args.skin_checkpoint,
+            args.seg_checkpoint,
+            (("no-cage skin", args.nocage_skin_checkpoint), ("no-cage seg", args.nocage_seg_checkpoint)),
+        ),
     ]
     tables = "\n\n".join(sections) + "\n"
     (args.out / "tables.md").write_text(tables)

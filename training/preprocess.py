@@ -18,6 +18,11 @@ network's parameters is computed here once, in a process pool over characters, a
   (for the loss's symmetry term, `training.losses`);
 * segmentation: faces whose three vertices are among the rows (as row indices) and their labels.
 
+With ``surface="mesh"`` (the paper's baseline, DiffusionNet run directly on the wild mesh without a
+cage: ``--no-cage`` in the training scripts) the "cage" of a sample is the variant mesh itself: the
+operators and features are those of the mesh, and no P is stored, because the mesh logits are the
+network's outputs at the row vertices (``record["mvc_path"]`` is None).
+
 Each sample is an ``.npz`` (allow_pickle=False) named by a hash of the character file's content hash,
 the variant, eps, the options and `PREPROCESS_VERSION`; a rerun with the same options only reads.
 """
@@ -38,6 +43,7 @@ from scipy.spatial import cKDTree
 PREPROCESS_VERSION = 1
 MIRROR_TOLERANCE = 1e-4  # unit-box units: vertices this close to each other's mirror image are a pair
 BONE_MIRROR_TOLERANCE = 0.02  # unit-box units, on the mean of head and tail distances
+SURFACES = ("cage", "mesh")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,6 +67,9 @@ class PreprocessOptions:
         Voxels along the cage's longest side for `volumetric_bone_distance`.
     seed : int
         Seeds pose choice, wild augmentation and row subsets.
+    surface : "cage" or "mesh"
+        What the network runs on: the cage (CageNet), or the mesh itself (the no-cage baseline; then
+        `eps_values` must hold a single value, which is ignored, and `cage_faces` is unused).
     """
 
     task: str
@@ -72,10 +81,15 @@ class PreprocessOptions:
     posed_variants: int = 2
     bone_distance_resolution: int = 64
     seed: int = 0
+    surface: str = "cage"
 
     def __post_init__(self):
         if self.task not in ("skin", "seg"):
             raise ValueError(f"task must be 'skin' or 'seg', got {self.task!r}")
+        if self.surface not in SURFACES:
+            raise ValueError(f"surface must be one of {SURFACES}, got {self.surface!r}")
+        if self.surface == "mesh" and len(self.eps_values) != 1:
+            raise ValueError("surface='mesh' has no cage offsets: pass a single eps value")
         if not self.eps_values or any(not 0 < e < 0.5 for e in self.eps_values):
             raise ValueError(f"eps_values must be offsets in (0, 0.5) unit-box units, got {self.eps_values}")
         if self.cage_faces < 100 or self.max_cage_faces < self.cage_faces:
@@ -284,23 +298,36 @@ def preprocess_character(character_path: Path, options: PreprocessOptions, cache
         row_rng = np.random.default_rng([options.seed, int(_hash(name, variant.tag)[:8], 16)])
         for eps in options.eps_values:
             key = _hash(
-                content, variant.tag, eps, dataclasses.asdict(options), _feature_spec(), PREPROCESS_VERSION
+                content, variant.tag, eps, _key_options(options), _feature_spec(), PREPROCESS_VERSION
             )
-            sample_path = cache_dir / "samples" / f"{options.task}_{name}_{key}.npz"
-            mvc_path = sample_path.with_suffix(".mvc.npy")
-            if sample_path.is_file() and mvc_path.is_file():
+            on_mesh = options.surface == "mesh"
+            prefix = f"{options.task}_nocage" if on_mesh else options.task
+            sample_path = cache_dir / "samples" / f"{prefix}_{name}_{key}.npz"
+            mvc_path = None if on_mesh else sample_path.with_suffix(".mvc.npy")
+            if sample_path.is_file() and (on_mesh or mvc_path.is_file()):
                 with np.load(sample_path, allow_pickle=False) as archive:
                     records.append(json.loads(str(archive["record_json"])))
                 continue
             started = time.perf_counter()
             mesh = variant.mesh
-            cage_vertices, cage_faces, cage_info = cached_cage(
-                mesh.vertices, mesh.faces, eps, options, cache_dir
-            )
+            if on_mesh:
+                from training.baselines import mesh_surface
+
+                cage_vertices, cage_faces, surface_index = mesh_surface(
+                    np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
+                )
+                unreferenced = int(len(mesh.vertices) - len(cage_vertices))
+                cage_info = {"surface": "mesh", "unreferenced_vertices": unreferenced}
+            else:
+                cage_vertices, cage_faces, cage_info = cached_cage(
+                    mesh.vertices, mesh.faces, eps, options, cache_dir
+                )
             operators = CageOperators.compute(
                 cage_vertices, cage_faces, k=options.k, cache_dir=cache_dir / "operators"
             )
             arrays = {"cage_vertices": cage_vertices, "cage_faces": cage_faces}
+            if on_mesh:  # the network's output vertex of every mesh vertex (`mesh_surface`)
+                arrays["surface_index"] = surface_index
             if options.task == "skin":
                 rows = choose_rows(len(mesh.vertices), mirror, options.max_rows, row_rng)
                 heads, tails = variant.heads[bones], variant.tails[bones]
@@ -331,15 +358,16 @@ def preprocess_character(character_path: Path, options: PreprocessOptions, cache
                     hks=network.segmentation_features(operators).astype(np.float32),
                 )
             arrays["rows"] = rows
-            binding = CageBinding(mesh.vertices, cage_vertices, cage_faces)
-            mvc = binding.matrix(rows).astype(np.float32)
+            if not on_mesh:
+                mvc = CageBinding(mesh.vertices, cage_vertices, cage_faces).matrix(rows).astype(np.float32)
             record = {
                 "character": name,
                 "variant": variant.tag,
                 "eps": float(eps),
                 "task": options.task,
+                "surface": options.surface,
                 "path": str(sample_path),
-                "mvc_path": str(mvc_path),
+                "mvc_path": None if on_mesh else str(mvc_path),
                 "n_vertices": int(len(mesh.vertices)),
                 "n_faces": int(len(mesh.faces)),
                 "rows": int(len(rows)),
@@ -352,12 +380,22 @@ def preprocess_character(character_path: Path, options: PreprocessOptions, cache
             }
             arrays["record_json"] = np.array(json.dumps(record))
             sample_path.parent.mkdir(parents=True, exist_ok=True)
-            np.save(mvc_path.with_name(mvc_path.name + ".partial.npy"), mvc)
-            os.replace(mvc_path.with_name(mvc_path.name + ".partial.npy"), mvc_path)
+            if not on_mesh:
+                np.save(mvc_path.with_name(mvc_path.name + ".partial.npy"), mvc)
+                os.replace(mvc_path.with_name(mvc_path.name + ".partial.npy"), mvc_path)
             np.savez(sample_path.with_name(sample_path.name + ".partial.npz"), **arrays)
             os.replace(sample_path.with_name(sample_path.name + ".partial.npz"), sample_path)
             records.append(record)
     return records
+
+
+def _key_options(options: PreprocessOptions) -> dict:
+    """The options as they enter a sample's cache key (`surface` only when it is not the default, so
+    the keys of cage samples stay those of the caches built before the option existed)."""
+    fields = dataclasses.asdict(options)
+    if fields["surface"] == "cage":
+        del fields["surface"]
+    return fields
 
 
 def _feature_spec() -> list:

@@ -98,10 +98,9 @@ def step_loss_factory(config: dict, device: torch.device):
             else np.sort(rng.choice(n_faces, size=per_step, replace=False))
         )
         rows, faces = _face_batch(arrays["face_rows"], chosen)
-        mvc = common.rows_to_tensor(sample["mvc"], rows, device)
         cage_logits = model(sample["operators"], tensors["hks"])
         return segmentation_loss(
-            mvc @ cage_logits,
+            common.mesh_logits(sample, rows, cage_logits),
             torch.as_tensor(faces, device=device),
             tensors["face_labels"][torch.as_tensor(chosen, device=device)],
         )
@@ -114,8 +113,7 @@ def predict_faces(model, sample) -> np.ndarray:
     """(m_s,) int64 predicted label of each stored face (eval mode)."""
     model.eval()
     logits = model(sample["operators"], sample["tensors"]["hks"])
-    mvc = common.rows_to_tensor(sample["mvc"], np.arange(len(sample["arrays"]["rows"])), logits.device)
-    vertex_logits = mvc @ logits
+    vertex_logits = common.mesh_logits(sample, np.arange(len(sample["arrays"]["rows"])), logits)
     faces = torch.as_tensor(sample["arrays"]["face_rows"], device=logits.device)
     return faces_from_vertex_logits(vertex_logits, faces).argmax(dim=1).cpu().numpy()
 
@@ -142,10 +140,9 @@ def seg_parity(model, checkpoint_path: Path, val_set: common.CageSampleDataset) 
     numpy_logits = NumpySegNet.from_checkpoint(checkpoint_path)(
         sample["cage_operators"], sample["arrays"]["hks"]
     )
-    mvc = np.asarray(sample["mvc"], dtype=np.float64)
     faces = sample["arrays"]["face_rows"]
-    torch_faces = (mvc @ torch_logits)[faces].mean(axis=1).argmax(axis=1)
-    numpy_faces = (mvc @ numpy_logits)[faces].mean(axis=1).argmax(axis=1)
+    torch_faces = common.mesh_logits_numpy(sample, torch_logits)[faces].mean(axis=1).argmax(axis=1)
+    numpy_faces = common.mesh_logits_numpy(sample, numpy_logits)[faces].mean(axis=1).argmax(axis=1)
     return {
         "character": sample["record"]["character"],
         "max_abs_logit_difference": float(np.abs(torch_logits - numpy_logits).max()),
@@ -160,13 +157,15 @@ def main(argv=None) -> dict:
     split = common.load_split(config)
     options = preprocess.PreprocessOptions(
         task="seg",
-        eps_values=tuple(config["train_eps"]),
+        # without a cage there is no offset to augment: one sample per mesh variant
+        eps_values=(config["test_eps"],) if config["no_cage"] else tuple(config["train_eps"]),
         cage_faces=config["cage_faces"],
         max_cage_faces=config["max_cage_faces"],
         k=config["k"],
         max_rows=config["max_rows"],
         posed_variants=config["posed_variants"],
         seed=config["seed"],
+        surface="mesh" if config["no_cage"] else "cage",
     )
     validation_options = dataclasses.replace(
         options, eps_values=(config["test_eps"],), posed_variants=0, max_rows=config["validation_rows"]

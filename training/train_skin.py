@@ -90,10 +90,9 @@ def step_loss_factory(config: dict, device: torch.device):
         position[take] = np.arange(len(take))
         partner = mirror[take]
         step_mirror = np.where(partner >= 0, position[np.maximum(partner, 0)], -1)
-        mvc = common.rows_to_tensor(sample["mvc"], take, device)
         cage_logits = model(sample["operators"], tensors["vertex_features"], tensors["pair_features"])
         return skinning_loss(
-            mvc @ cage_logits,
+            common.mesh_logits(sample, take, cage_logits),
             tensors["weights"][torch.as_tensor(take, device=device)],
             torch.as_tensor(step_mirror, device=device),
             tensors["bone_mirror"],
@@ -109,8 +108,7 @@ def predict(model, sample) -> np.ndarray:
     model.eval()
     tensors = sample["tensors"]
     logits = model(sample["operators"], tensors["vertex_features"], tensors["pair_features"])
-    mvc = common.rows_to_tensor(sample["mvc"], np.arange(len(sample["arrays"]["rows"])), logits.device)
-    mesh_logits = mvc @ logits
+    mesh_logits = common.mesh_logits(sample, np.arange(len(sample["arrays"]["rows"])), logits)
     return torch.softmax(mesh_logits.double(), dim=1).cpu().numpy()
 
 
@@ -143,6 +141,7 @@ def main(argv=None) -> dict:
         posed_variants=config["posed_variants"],
         bone_distance_resolution=config["bone_distance_resolution"],
         seed=config["seed"],
+        surface="mesh" if config["no_cage"] else "cage",
     )
     validation_options = dataclasses.replace(options, posed_variants=0, max_rows=config["validation_rows"])
     started = time.time()
@@ -197,9 +196,8 @@ def skin_parity(model, checkpoint_path: Path, val_set: common.CageSampleDataset)
     numpy_logits = numpy_net(
         sample["cage_operators"], sample["arrays"]["vertex_features"], sample["arrays"]["pair_features"]
     )
-    mvc = np.asarray(sample["mvc"], dtype=np.float64)
-    torch_weights = softmax_rows(mvc @ torch_logits.cpu().numpy())
-    numpy_weights = softmax_rows(mvc @ numpy_logits)
+    torch_weights = softmax_rows(common.mesh_logits_numpy(sample, torch_logits.cpu().numpy()))
+    numpy_weights = softmax_rows(common.mesh_logits_numpy(sample, numpy_logits))
     return {
         "character": sample["record"]["character"],
         "max_abs_logit_difference": float(np.abs(torch_logits.cpu().numpy() - numpy_logits).max()),
