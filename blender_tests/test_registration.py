@@ -1,6 +1,7 @@
 """Registration is symmetric: unregister leaves no class or property behind, and register works again."""
 
 import bpy
+import pytest
 import rigs
 
 import cagenet_addon
@@ -54,6 +55,13 @@ def test_defaults_match_the_paper_and_game_engines():
     props = bpy.context.scene.cagenet_skin
     defaults = properties.SkinSettings()
     assert (defaults.cage_faces, defaults.eps, defaults.max_influences) == (0, 0.01, 4)
+    # the post-processing the evaluation measures as "ours, add-on defaults" (training/evaluate.py)
+    from cagenet_engine.pipeline import RIGGING_MAX_INFLUENCES, RIGGING_PRUNE_THRESHOLD
+
+    assert (defaults.max_influences, defaults.prune_threshold) == (
+        RIGGING_MAX_INFLUENCES,
+        RIGGING_PRUNE_THRESHOLD,
+    )
     for name in (
         "max_influences",
         "prune_threshold",
@@ -62,7 +70,10 @@ def test_defaults_match_the_paper_and_game_engines():
         "keep_locked",
         "write_mode",
     ):
-        assert getattr(props, name) == getattr(defaults, name), name
+        expected = getattr(defaults, name)
+        if isinstance(expected, float):  # FloatProperty stores float32
+            expected = pytest.approx(expected, rel=1e-6)
+        assert getattr(props, name) == expected, name
 
 
 class RecordingLayout:

@@ -53,8 +53,8 @@ class SkinSettings:
 
     cage_faces: int = 0
     eps: float = 0.01
-    max_influences: int = 4
-    prune_threshold: float = 0.0
+    max_influences: int = 4  # = cagenet_engine.pipeline.RIGGING_MAX_INFLUENCES (the engine loads lazily)
+    prune_threshold: float = 0.01  # = RIGGING_PRUNE_THRESHOLD
     normalise: bool = True
     deform_only: bool = True
     keep_locked: bool = True
@@ -93,9 +93,9 @@ class CAGENET_PG_settings(bpy.types.PropertyGroup):
     )
     prune_threshold: FloatProperty(
         name="Prune Below",
-        description="Weights smaller than this are removed and the rest renormalised; 0 keeps all "
-        "non-zero weights",
-        default=0.0,
+        description="Weights smaller than this are removed and the rest renormalised (0.01 cleans the "
+        "faint tails a network's softmax leaves on far bones); 0 keeps all non-zero weights",
+        default=0.01,
         min=0.0,
         max=0.5,
         precision=4,
