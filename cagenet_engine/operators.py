@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 import scipy.sparse
+import scipy.sparse.csgraph
 import scipy.sparse.linalg
 
 # Bump when anything that changes the cached arrays changes.
@@ -113,7 +114,49 @@ def cotangent_laplacian_and_mass(vertices, faces):
 def generalised_eigenpairs(laplacian, mass, k):
     """(c,c) csr PSD, (c,) positive, int -> (evals (k',) float64 ascending >= 0, evecs (c,k') float64).
 
-    Solves L phi = lambda M phi for the k smallest eigenvalues, k' = min(k, c). Uses a dense solver
+    Solves L phi = lambda M phi for the k smallest eigenvalues, k' = min(k, c). A surface in several
+    connected components (a cage is one; a wild mesh given to the no-cage baseline can be thousands) is
+    solved component by component, since L and M are block diagonal over them: with at least k'
+    components the k' smallest eigenvalues are all 0 and their vectors the normalised indicators of the
+    k' components of largest mass (a zero eigenspace has no preferred basis; this one is deterministic);
+    with fewer, each component's own smallest eigenpairs are merged. Lanczos on the whole matrix converges
+    slowly on such a cluster of zero eigenvalues (minutes for a 20K-vertex mesh of 30 parts).
+    """
+    c = laplacian.shape[0]
+    if k < 1:
+        raise ValueError(f"k: expected a positive number of eigenpairs, got {k}")
+    n_components, labels = scipy.sparse.csgraph.connected_components(laplacian, directed=False)
+    if n_components == 1:
+        return _connected_eigenpairs(laplacian, mass, k)
+    k = min(k, c)
+    component_mass = np.bincount(labels, weights=mass, minlength=n_components)
+    by_mass = np.argsort(-component_mass, kind="stable")
+    if n_components >= k:
+        chosen = by_mass[:k]
+        column = np.full(n_components, -1, dtype=np.int64)
+        column[chosen] = np.arange(k)
+        evecs = np.zeros((c, k))
+        inside = column[labels] >= 0
+        evecs[np.flatnonzero(inside), column[labels[inside]]] = 1.0 / np.sqrt(component_mass[labels[inside]])
+        return np.zeros(k), evecs
+    members = np.argsort(labels, kind="stable")
+    starts = np.searchsorted(labels[members], np.arange(n_components + 1))
+    found = []  # (eigenvalue, component rank, vertex ids, eigenvector)
+    for rank, component in enumerate(by_mass):
+        vertices = members[starts[component] : starts[component + 1]]
+        block = laplacian[vertices][:, vertices].tocsr()
+        evals, evecs = _connected_eigenpairs(block, mass[vertices], min(k, len(vertices)))
+        found += [(evals[j], rank, vertices, evecs[:, j]) for j in range(len(evals))]
+    found.sort(key=lambda item: (item[0], item[1]))
+    evals = np.array([item[0] for item in found[:k]])
+    evecs = np.zeros((c, k))
+    for j, (_, _, vertices, vector) in enumerate(found[:k]):
+        evecs[vertices, j] = vector
+    return evals, evecs
+
+
+def _connected_eigenpairs(laplacian, mass, k):
+    """`generalised_eigenpairs` of one connected surface. Uses a dense solver
     when c <= max(k + 1, 400) (shift-invert Lanczos needs k < c and is slower than dense there);
     otherwise scipy's eigsh in shift-invert mode about a small negative shift, retried with a tenfold
     larger shift when the factorisation or the iteration fails (as DiffusionNet's reference grows its
@@ -123,8 +166,6 @@ def generalised_eigenpairs(laplacian, mass, k):
     first try.
     """
     c = laplacian.shape[0]
-    if k < 1:
-        raise ValueError(f"k: expected a positive number of eigenpairs, got {k}")
     if c <= max(k + 1, 400):
         evals, evecs = scipy.linalg.eigh(laplacian.toarray(), np.diag(mass))
         evals, evecs = evals[:k], evecs[:, :k]

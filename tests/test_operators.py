@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import scipy.linalg
 from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
@@ -219,10 +220,10 @@ def test_zero_area_faces_are_skipped():
     assert abs(operators.laplacian @ np.ones(61)).max() < 1e-12
 
 
-def test_a_soup_with_slivers_gets_one_zero_eigenvalue_per_triangle():
-    # 600 separate triangles, a third of them slivers: L - sigma M factors as exactly singular on the first
-    # try (cot weights of 1e6 beside masses of 1e-11); the retry's identity shift gets through, and the
-    # Rayleigh quotients report L's own eigenvalues: 0 for every component indicator.
+def test_a_soup_with_slivers_gets_the_indicators_of_its_largest_triangles():
+    # 600 separate triangles, a third of them slivers (cot weights of 1e6 beside masses of 1e-11: shift-
+    # invert Lanczos on the whole matrix factors it as exactly singular): with more components than k,
+    # the k smallest eigenvalues are all 0, one indicator per triangle, the k triangles of largest area.
     rng = np.random.default_rng(0)
     corners = rng.uniform(-1, 1, (600, 1, 3)) + 0.02 * rng.normal(size=(600, 3, 3))
     sliver = rng.random(600) < 0.3
@@ -233,8 +234,26 @@ def test_a_soup_with_slivers_gets_one_zero_eigenvalue_per_triangle():
 
     laplacian, mass = cotangent_laplacian_and_mass(vertices, faces)
     evals, evecs = generalised_eigenpairs(laplacian, mass, 16)
-    assert evals.shape == (16,) and np.abs(evals).max() < 1e-8
-    assert abs(evecs.T @ (mass[:, None] * evecs) - np.eye(16)).max() < 1e-6
-    # each eigenvector is constant on every triangle (it lies in the span of the component indicators)
-    per_face = evecs[faces]
-    assert np.abs(per_face - per_face.mean(axis=1, keepdims=True)).max() < 1e-6 * np.abs(evecs).max()
+    assert evals.shape == (16,) and np.abs(evals).max() == 0.0
+    assert abs(evecs.T @ (mass[:, None] * evecs) - np.eye(16)).max() < 1e-12
+    np.testing.assert_allclose(laplacian @ evecs, 0.0, atol=1e-9)
+    area = mass[faces].sum(axis=1)
+    largest = set(np.argsort(-area)[:16])
+    assert {int(np.flatnonzero(evecs[:, j])[0]) // 3 for j in range(16)} == largest
+
+
+def test_separate_components_are_solved_apart_and_merged_like_the_whole():
+    from cagenet_engine.operators import cotangent_laplacian_and_mass
+
+    first, first_faces = perturbed_sphere(300, seed=1)
+    second, second_faces = perturbed_sphere(250, seed=2)
+    vertices = np.vstack([first, 0.5 * second + 3.0])  # a smaller second sphere: distinct spectra
+    faces = np.vstack([first_faces, second_faces + len(first)])
+    laplacian, mass = cotangent_laplacian_and_mass(vertices, faces)
+    evals, evecs = generalised_eigenpairs(laplacian, mass, 20)
+    dense = scipy.linalg.eigh(laplacian.toarray(), np.diag(mass), eigvals_only=True)[:20]
+    np.testing.assert_allclose(evals, np.clip(dense, 0, None), atol=1e-7)
+    assert abs(evecs.T @ (mass[:, None] * evecs) - np.eye(20)).max() < 1e-8
+    residual = laplacian @ evecs - (mass[:, None] * evecs) * evals
+    assert np.abs(residual).max() < 1e-6
+    assert (evals[:2] < 1e-10).all() and evals[2] > 1e-3  # one zero per sphere
