@@ -433,15 +433,20 @@ def test_shipped_checkpoints_carry_their_training_record_and_load_without_torch(
 # the no-cage baseline (DiffusionNet on the mesh itself)
 
 
-def test_mesh_surface_drops_unreferenced_vertices_and_maps_them_to_the_nearest_used_one():
+def test_mesh_surface_drops_zero_area_faces_and_maps_left_out_vertices_to_the_nearest_used_one():
     from training.baselines import mesh_surface
 
-    vertices = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 5], [0.9, 0.1, 0.0], [0, 0, 1]], float)
-    faces = np.array([[0, 1, 2], [0, 2, 5]])
+    vertices = np.array(
+        [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 5], [0.9, 0.1, 0.0], [0, 0, 1], [0.3, 0, 0]], float
+    )
+    faces = np.array([[0, 1, 2], [0, 2, 5], [0, 1, 6]])  # the last one has zero area
     surface_vertices, surface_faces, surface_index = mesh_surface(vertices, faces)
-    assert len(surface_vertices) == 4 and surface_faces.max() == 3
-    np.testing.assert_array_equal(surface_vertices[surface_faces], vertices[faces])
-    np.testing.assert_array_equal(surface_index, [0, 1, 2, 3, 1, 3])  # (0,0,5) is nearest to (0,0,1)
+    assert len(surface_vertices) == 4 and len(surface_faces) == 2
+    np.testing.assert_array_equal(surface_vertices[surface_faces], vertices[faces[:2]])
+    # (0,0,5) is nearest to (0,0,1), (0.9,0.1,0) to (1,0,0), (0.3,0,0) on the dropped face to (0,0,0)
+    np.testing.assert_array_equal(surface_index, [0, 1, 2, 3, 1, 3, 0])
+    with pytest.raises(ValueError, match="zero area"):
+        mesh_surface(vertices, faces[2:])
 
 
 def test_no_cage_baseline_trains_on_the_mesh_and_only_the_evaluation_takes_its_checkpoint(cache, tmp_path):

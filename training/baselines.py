@@ -442,6 +442,9 @@ def bbw_weights(
 # ------------------------------------------------------------------------ DiffusionNet without a cage
 
 NOCAGE_CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
+# faces below this fraction of the largest face's area are dropped (the cotangent Laplacian skips them
+# below 1e-14; the margin keeps a vertex from hanging on a sliver of almost no mass)
+ZERO_AREA = 1e-12
 
 
 def _nocage_network(checkpoint, kinds):
@@ -467,7 +470,8 @@ def _nocage_network(checkpoint, kinds):
 
 
 def mesh_surface(vertices, faces):
-    """The surface a no-cage network runs on: the mesh without the vertices that no face uses.
+    """The surface a no-cage network runs on: the mesh without its zero-area faces and without the
+    vertices that no remaining face uses (the Laplacian and the mass have nothing to say about them).
 
     Parameters
     ----------
@@ -476,13 +480,19 @@ def mesh_surface(vertices, faces):
 
     Returns
     -------
-    surface_vertices : (s, 3) float64, the vertices some face uses
-    surface_faces : (m, 3) int64 into surface_vertices
+    surface_vertices : (s, 3) float64, the vertices some face of non-zero area uses
+    surface_faces : (m', 3) int64 into surface_vertices, the faces of non-zero area
     surface_index : (n,) int64, for every mesh vertex the surface vertex whose output it takes: itself, or
-        for an unreferenced vertex (the Laplacian has nothing to say about it) the nearest used vertex.
+        for a vertex left out the nearest surface vertex.
     """
     from scipy.spatial import cKDTree
 
+    corners = vertices[faces]
+    cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    double_area = np.linalg.norm(cross, axis=1)
+    faces = faces[double_area > ZERO_AREA * max(double_area.max(), 1e-300)]
+    if len(faces) == 0:
+        raise ValueError("every face has zero area: there is no surface to run on")
     used = np.zeros(len(vertices), dtype=bool)
     used[faces.ravel()] = True
     used_ids = np.flatnonzero(used)
@@ -560,7 +570,7 @@ def diffusionnet_nocage_face_labels(vertices, faces, checkpoint):
     vertices = _check_points(vertices)
     faces = _check_faces(faces, len(vertices))
     net = _nocage_network(checkpoint, ("seg",))
-    surface_vertices, surface_faces, _ = mesh_surface(vertices, faces)
+    surface_vertices, surface_faces, surface_index = mesh_surface(vertices, faces)
     operators = _mesh_operators(surface_vertices, surface_faces, net.k)
-    logits = net(operators, engine_network.segmentation_features(operators))
-    return logits[surface_faces].mean(axis=1).argmax(axis=1).astype(np.int64)
+    logits = net(operators, engine_network.segmentation_features(operators))[surface_index]
+    return logits[faces].mean(axis=1).argmax(axis=1).astype(np.int64)
