@@ -703,7 +703,7 @@ def segmentation_table(rows):
 
 # -------------------------------------------------------------------------------------------- figures
 
-FIGURE_METHODS = ("ours", "bone_heat_merged", "nearest_bone")
+FIGURE_METHODS = ("ours", "bone_heat_merged", "nearest_bone", "nocage")
 
 
 VIEWS = {"front": (0, 2, 1, 1.0), "side": (1, 2, 0, -1.0)}  # screen x, screen y, depth axis, depth sign
@@ -748,7 +748,7 @@ def weight_face_colours(weights, faces, palette):
 
 
 WILD_FIGURE_VARIANT = "soup_flipped"
-WILD_FIGURE_METHODS = ("ours", "bone_heat", "bone_heat_merged")
+WILD_FIGURE_METHODS = ("ours", "bone_heat", "bone_heat_merged", "nocage")
 
 
 def _stored_weights(out, stem, variant, methods):
