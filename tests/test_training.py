@@ -180,8 +180,68 @@ def test_segmentation_loss_averages_vertex_logits_to_faces():
         losses.segmentation_loss(vertex_logits, faces, torch.tensor([0]))
 
 
+def test_label_smoothing_mixes_the_uniform_target_into_the_face_cross_entropy():
+    vertex_logits = torch.tensor([[2.0, 0.0, -1.0], [0.5, 1.0, 0.0], [0.0, 0.0, 3.0], [1.0, -2.0, 0.0]])
+    faces, labels = torch.tensor([[0, 1, 2], [1, 2, 3]]), torch.tensor([0, 2])
+    plain = losses.segmentation_loss(vertex_logits, faces, labels)
+    assert float(losses.segmentation_loss(vertex_logits, faces, labels, 0.0)["loss"]) == float(plain["loss"])
+    log_p = torch.log_softmax(vertex_logits[faces].mean(dim=1), dim=1)  # (2 faces, 3 labels)
+    nll, uniform = -log_p[torch.arange(2), labels].mean(), -log_p.mean()
+    smoothed = losses.segmentation_loss(vertex_logits, faces, labels, label_smoothing=0.1)
+    assert float(smoothed["loss"]) == pytest.approx(float(0.9 * nll + 0.1 * uniform), rel=1e-6)
+    assert float(smoothed["accuracy"]) == float(plain["accuracy"])
+    with pytest.raises(ValueError, match="label_smoothing"):
+        losses.segmentation_loss(vertex_logits, faces, labels, label_smoothing=1.0)
+
+
 # ---------------------------------------------------------------------------------------------------
 # loop pieces
+
+
+def _one_step(weight_decay: float | None):
+    """(weight, bias) of a seeded Linear(3, 2) after one step on a fixed loss: make_optimizer's, or
+    torch's plain Adam when `weight_decay` is None."""
+    torch.manual_seed(0)
+    model = torch.nn.Linear(3, 2)
+    if weight_decay is None:
+        optimizer = torch.optim.Adam(model.parameters(), lr=1e-2)
+    else:
+        optimizer, _ = common.make_optimizer(model.parameters(), 1e-2, 10, weight_decay=weight_decay)
+    (model(torch.tensor([[1.0, -2.0, 0.5]])) ** 2).sum().backward()
+    optimizer.step()
+    return model.weight.detach().clone(), model.bias.detach().clone()
+
+
+def test_weight_decay_shrinks_weight_matrices_only_and_zero_is_plain_adam():
+    torch.manual_seed(0)
+    initial_weight = torch.nn.Linear(3, 2).weight.detach().clone()
+    adam_weight, adam_bias = _one_step(None)
+    zero_weight, zero_bias = _one_step(0.0)
+    assert torch.equal(zero_weight, adam_weight) and torch.equal(zero_bias, adam_bias)  # bit for bit
+    decayed_weight, decayed_bias = _one_step(0.5)
+    # AdamW: w <- w - lr * wd * w - (Adam's step); biases (1-D) are not decayed
+    torch.testing.assert_close(decayed_weight, adam_weight - 1e-2 * 0.5 * initial_weight, rtol=0, atol=1e-7)
+    assert not torch.equal(decayed_weight, adam_weight)
+    assert torch.equal(decayed_bias, adam_bias)
+    with pytest.raises(ValueError, match="weight decay"):
+        common.make_optimizer(torch.nn.Linear(3, 2).parameters(), 1e-2, 10, weight_decay=-1.0)
+
+
+def test_resume_refuses_a_different_regularisation_and_reads_old_states_as_unregularised(tmp_path):
+    model = torch.nn.Linear(3, 2)
+    optimizer, scheduler = common.make_optimizer(model.parameters(), 1e-2, 10)
+    old = {"lr": 1e-2, "epochs": 3}  # saved before weight_decay / label_smoothing existed
+    common.save_training_state(tmp_path / "old.pt", model, optimizer, scheduler, 1, old)
+    unregularised = dict(old, weight_decay=0.0, label_smoothing=0.0, width=0)
+    assert common.load_training_state(tmp_path / "old.pt", model, optimizer, scheduler, unregularised)[0] == 1
+    for key, value in (("weight_decay", 0.05), ("label_smoothing", 0.1), ("width", 32)):
+        with pytest.raises(ValueError, match=key):
+            common.load_training_state(tmp_path / "old.pt", model, config=dict(unregularised, **{key: value}))
+    decayed = dict(unregularised, weight_decay=0.05)
+    common.save_training_state(tmp_path / "new.pt", model, optimizer, scheduler, 2, decayed)
+    with pytest.raises(ValueError, match="weight_decay"):
+        common.load_training_state(tmp_path / "new.pt", model, config=unregularised)
+    assert common.load_training_state(tmp_path / "new.pt", model, config=dict(decayed, epochs=9))[0] == 2
 
 
 def test_step_rows_keep_mirror_partners_and_all_rows_when_few():
@@ -353,11 +413,24 @@ def test_segmentation_training_runs_with_cage_offset_augmentation(cache, tmp_pat
             "512",
             "--epochs",
             "2",
+            "--weight-decay",
+            "0.05",
+            "--label-smoothing",
+            "0.1",
+            "--width",
+            "16",
             *TINY,
         ]
     )
     metadata = json.loads((work / "seg.json").read_text())
     assert metadata["kind"] == "seg"
+    hyper_parameters = metadata["training"]["hyper_parameters"]
+    assert (hyper_parameters["weight_decay"], hyper_parameters["label_smoothing"]) == (0.05, 0.1)
+    assert metadata["architecture"]["trunk"]["width"] == 16
+    validation = metadata["metrics"]["validation"]
+    assert list(validation["per_character"]) == metadata["training"]["data"]["validation_characters"]
+    assert validation["accuracy"] == pytest.approx(np.mean(list(validation["per_character"].values())))
+    assert "val_per_character" not in common.LossLog(work / "log.csv", work / "curves.png").rows()[-1]
     assert metadata["training"]["data"]["train_samples"] == 4  # 2 characters x 1 mesh x 2 offsets
     assert metadata["training"]["data"]["train_meshes"] == 2
     assert 0.0 <= metadata["metrics"]["validation"]["accuracy"] <= 1.0

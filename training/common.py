@@ -155,16 +155,37 @@ def make_sampler(dataset: Dataset, context: DistributedContext, seed: int, shuff
 
 
 def make_optimizer(
-    parameters: Iterable[torch.nn.Parameter], lr: float, halve_every: int
+    parameters: Iterable[torch.nn.Parameter], lr: float, halve_every: int, weight_decay: float = 0.0
 ) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.StepLR]:
-    """Adam at `lr`, halved every `halve_every` epochs (the paper's schedule; scheduler steps per epoch)."""
+    """Adam at `lr`, halved every `halve_every` epochs (the paper's schedule; scheduler steps per epoch).
+
+    With ``weight_decay > 0`` the optimiser is AdamW (decoupled decay: each step also multiplies a
+    weight by ``1 - lr * weight_decay``), applied to the weight matrices only (parameters with two or
+    more dimensions); biases and the 1-D learned diffusion times are not decayed. ``weight_decay = 0``
+    is plain Adam, exactly as before the option existed.
+    """
     if lr <= 0 or not math.isfinite(lr):
         raise ValueError(f"learning rate must be a positive number, got {lr}")
     if halve_every < 1:
         raise ValueError(f"halve_every must be >= 1 epoch, got {halve_every}")
-    optimizer = torch.optim.Adam(parameters, lr=lr)
+    if weight_decay < 0 or not math.isfinite(weight_decay):
+        raise ValueError(f"weight decay must be a finite number >= 0 (0: off), got {weight_decay}")
+    if weight_decay == 0:
+        optimizer = torch.optim.Adam(parameters, lr=lr)
+    else:
+        parameters = list(parameters)
+        groups = [
+            {"params": [p for p in parameters if p.ndim >= 2], "weight_decay": weight_decay},
+            {"params": [p for p in parameters if p.ndim < 2], "weight_decay": 0.0},
+        ]
+        optimizer = torch.optim.AdamW([g for g in groups if g["params"]], lr=lr)
     scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=halve_every, gamma=0.5)
     return optimizer, scheduler
+
+
+# Options added after runs were saved, with the value that reproduces the behaviour from before they
+# existed: a configuration (saved or current) that lacks one of them is compared as having this value.
+NEUTRAL_OPTION_VALUES = {"weight_decay": 0.0, "label_smoothing": 0.0, "width": 0}
 
 
 def save_training_state(
@@ -222,10 +243,12 @@ def load_training_state(
             "epochs", "resume", "work_dir", "device", "workers", "data_dir", "cache_dir", "threads",
             "time_budget_min", "validate_every", "ship", "preprocess_only",
         }
+        # a state saved before an option existed ran with the option's neutral value
+        saved, current = {**NEUTRAL_OPTION_VALUES, **saved_config}, {**NEUTRAL_OPTION_VALUES, **config}
         differing = sorted(
             key
-            for key in set(saved_config) | set(config)
-            if key not in ignored and saved_config.get(key) != config.get(key)
+            for key in set(saved) | set(current)
+            if key not in ignored and saved.get(key) != current.get(key)
         )
         if differing:
             raise ValueError(
@@ -378,7 +401,8 @@ def run_epochs(
         loop back-propagates ``"loss"`` and logs the epoch mean of every entry as ``train_<name>``.
     validate : callable or None
         ``validate(unwrapped model) -> {name: value}`` run on the main rank every `validate_every`
-        epochs and after the last one; logged as ``val_<name>``.
+        epochs and after the last one; its scalar entries are logged as ``val_<name>``, and every entry
+        (scalar or not, e.g. a per-character dict) is kept in the best-so-far record.
     first_epoch, epochs : int
         Epochs already completed (0 for a fresh run) and the total to reach.
     best_key : str
@@ -441,7 +465,10 @@ def run_epochs(
             and (epoch % validate_every == 0 or epoch == epochs or out_of_time)
         ):
             last_val = validate(unwrap_model(model))
-            row.update({f"val_{name}": value for name, value in last_val.items()})
+            # scalars go to the log; other entries (e.g. per-character dicts) only to the best record
+            row.update(
+                {f"val_{name}": value for name, value in last_val.items() if isinstance(value, int | float)}
+            )
             if not best or last_val[best_key] < best["value"]:
                 best = {"epoch": epoch, "value": last_val[best_key], "metrics": last_val}
                 if on_best is not None:
@@ -799,7 +826,9 @@ def train_and_export(
     work_dir = Path(work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
     model = wrap_model(model, context)
-    optimizer, scheduler = make_optimizer(model.parameters(), config["lr"], config["halve_every"])
+    optimizer, scheduler = make_optimizer(
+        model.parameters(), config["lr"], config["halve_every"], config.get("weight_decay", 0.0)
+    )
     log = LossLog(work_dir / "log.csv", work_dir / "curves.png")
     first_epoch, best = 0, {}
     if config["resume"]:

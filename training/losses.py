@@ -115,7 +115,9 @@ def faces_from_vertex_logits(vertex_logits: torch.Tensor, faces: torch.Tensor) -
     return vertex_logits[faces].mean(dim=1)
 
 
-def segmentation_loss(vertex_logits: torch.Tensor, faces: torch.Tensor, face_labels: torch.Tensor) -> dict:
+def segmentation_loss(
+    vertex_logits: torch.Tensor, faces: torch.Tensor, face_labels: torch.Tensor, label_smoothing: float = 0.0
+) -> dict:
     """Cross-entropy on faces after averaging vertex logits to faces.
 
     Parameters
@@ -126,6 +128,9 @@ def segmentation_loss(vertex_logits: torch.Tensor, faces: torch.Tensor, face_lab
         Faces as row indices into `vertex_logits`.
     face_labels : (m,) int64 tensor
         Label of each face in [0, L).
+    label_smoothing : float
+        In [0, 1): the target puts ``1 - label_smoothing`` on the face's label and spreads
+        ``label_smoothing`` evenly over all L labels (torch's cross_entropy); 0 is plain cross-entropy.
 
     Returns
     -------
@@ -136,7 +141,9 @@ def segmentation_loss(vertex_logits: torch.Tensor, faces: torch.Tensor, face_lab
             "faces must be (m, 3) and face_labels (m,); "
             f"got {tuple(faces.shape)} and {tuple(face_labels.shape)}"
         )
+    if not 0.0 <= label_smoothing < 1.0:
+        raise ValueError(f"label_smoothing must lie in [0, 1) (0: off), got {label_smoothing}")
     face_logits = faces_from_vertex_logits(vertex_logits, faces)
-    loss = functional.cross_entropy(face_logits, face_labels)
+    loss = functional.cross_entropy(face_logits, face_labels, label_smoothing=label_smoothing)
     accuracy = (face_logits.argmax(dim=1) == face_labels).float().mean()
     return {"loss": loss, "accuracy": accuracy.detach()}

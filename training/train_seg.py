@@ -76,7 +76,37 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--test-eps", type=float, default=TEST_EPS, help="validation cage offset (paper %(default)s)"
     )
+    parser.add_argument(
+        "--weight-decay",
+        type=float,
+        default=0.0,
+        help="AdamW decoupled weight decay of the weight matrices (0: plain Adam, as shipped; not paper)",
+    )
+    parser.add_argument(
+        "--label-smoothing",
+        type=float,
+        default=0.0,
+        help="cross-entropy label smoothing in [0, 1) (0: off, as shipped; not in the paper)",
+    )
+    parser.add_argument(
+        "--width",
+        type=int,
+        default=0,
+        help="trunk width of SegNet (0: the architecture's default, 64; the paper's)",
+    )
     return parser
+
+
+def seg_architecture(width: int) -> dict:
+    """SegNet's architecture dict: the default one, or with trunk width (and MLP hidden sizes) `width`."""
+    from cagenet_engine.network import default_architecture
+
+    if width < 0:
+        raise ValueError(f"--width must be >= 1 (or 0 for the default), got {width}")
+    architecture = default_architecture("seg")
+    if width:
+        architecture["trunk"] = dict(architecture["trunk"], width=width, mlp_hidden=[width, width])
+    return architecture
 
 
 def _face_batch(face_rows: np.ndarray, chosen: np.ndarray):
@@ -88,6 +118,7 @@ def _face_batch(face_rows: np.ndarray, chosen: np.ndarray):
 def step_loss_factory(config: dict, device: torch.device):
     """The per-sample training step: forward on the cage, P rows of the drawn faces, face cross-entropy."""
     per_step = int(config["faces_per_step"])
+    label_smoothing = float(config.get("label_smoothing", 0.0))
 
     def step_loss(model, sample, rng):
         arrays, tensors = sample["arrays"], sample["tensors"]
@@ -104,6 +135,7 @@ def step_loss_factory(config: dict, device: torch.device):
             mvc @ cage_logits,
             torch.as_tensor(faces, device=device),
             tensors["face_labels"][torch.as_tensor(chosen, device=device)],
+            label_smoothing=label_smoothing,
         )
 
     return step_loss
@@ -121,14 +153,26 @@ def predict_faces(model, sample) -> np.ndarray:
 
 
 def validation_metrics(model, dataset: common.CageSampleDataset) -> dict:
-    """Face accuracy per validation mesh (eps 0.005 cages), averaged over meshes; error = 1 - accuracy."""
-    accuracies = []
+    """Face accuracy per validation mesh (eps 0.005 cages), averaged over meshes; error = 1 - accuracy.
+
+    ``per_character`` maps each validation mesh's character to its accuracy (kept in the checkpoint
+    metadata, not in log.csv).
+    """
+    per_character = {}
     for index in range(len(dataset)):
         sample = dataset[index]
         predicted = predict_faces(model, sample)
-        accuracies.append(float(np.mean(predicted == sample["arrays"]["face_labels"])))
+        per_character[sample["record"]["character"]] = float(
+            np.mean(predicted == sample["arrays"]["face_labels"])
+        )
+    accuracies = list(per_character.values())
     accuracy = float(np.mean(accuracies))
-    return {"accuracy": accuracy, "error": 1.0 - accuracy, "min_accuracy": float(np.min(accuracies))}
+    return {
+        "accuracy": accuracy,
+        "error": 1.0 - accuracy,
+        "min_accuracy": float(np.min(accuracies)),
+        "per_character": per_character,
+    }
 
 
 def seg_parity(model, checkpoint_path: Path, val_set: common.CageSampleDataset) -> dict:
@@ -156,6 +200,12 @@ def seg_parity(model, checkpoint_path: Path, val_set: common.CageSampleDataset) 
 def main(argv=None) -> dict:
     config, context = common.start_run(build_parser(), argv, defaults=DEFAULTS, paper=PAPER)
     from training.model import SegNet
+
+    architecture = seg_architecture(config["width"])  # bad options fail before the preprocessing
+    if not 0.0 <= config["label_smoothing"] < 1.0:
+        raise ValueError(f"--label-smoothing must lie in [0, 1) (0: off), got {config['label_smoothing']}")
+    if config["weight_decay"] < 0:
+        raise ValueError(f"--weight-decay must be >= 0 (0: off), got {config['weight_decay']}")
 
     split = common.load_split(config)
     options = preprocess.PreprocessOptions(
@@ -191,7 +241,7 @@ def main(argv=None) -> dict:
     val_set = common.CageSampleDataset([[r] for r in val_records], **dataset_kwargs)
     summary = common.train_and_export(
         task="seg",
-        model=SegNet(k=config["k"]),
+        model=SegNet(architecture, k=config["k"]),
         config=config,
         context=context,
         train_set=train_set,
