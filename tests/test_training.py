@@ -232,9 +232,9 @@ def test_resume_refuses_a_different_regularisation_and_reads_old_states_as_unreg
     optimizer, scheduler = common.make_optimizer(model.parameters(), 1e-2, 10)
     old = {"lr": 1e-2, "epochs": 3}  # saved before weight_decay / label_smoothing existed
     common.save_training_state(tmp_path / "old.pt", model, optimizer, scheduler, 1, old)
-    unregularised = dict(old, weight_decay=0.0, label_smoothing=0.0, width=0)
+    unregularised = dict(old, weight_decay=0.0, label_smoothing=0.0, width=0, train_seed=None)
     assert common.load_training_state(tmp_path / "old.pt", model, optimizer, scheduler, unregularised)[0] == 1
-    for key, value in (("weight_decay", 0.05), ("label_smoothing", 0.1), ("width", 32)):
+    for key, value in (("weight_decay", 0.05), ("label_smoothing", 0.1), ("width", 32), ("train_seed", 1)):
         with pytest.raises(ValueError, match=key):
             common.load_training_state(tmp_path / "old.pt", model, config=dict(unregularised, **{key: value}))
     decayed = dict(unregularised, weight_decay=0.05)

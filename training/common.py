@@ -185,7 +185,7 @@ def make_optimizer(
 
 # Options added after runs were saved, with the value that reproduces the behaviour from before they
 # existed: a configuration (saved or current) that lacks one of them is compared as having this value.
-NEUTRAL_OPTION_VALUES = {"weight_decay": 0.0, "label_smoothing": 0.0, "width": 0}
+NEUTRAL_OPTION_VALUES = {"weight_decay": 0.0, "label_smoothing": 0.0, "width": 0, "train_seed": None}
 
 
 def save_training_state(
@@ -636,7 +636,20 @@ def add_common_arguments(parser: argparse.ArgumentParser, *, task: str, defaults
         default=None,
         help="continue from a resume file (default <work-dir>/last.pt)",
     )
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="seeds the preprocessing (posed variants, row subsets: a new seed fills a new cache) and, "
+        "unless --train-seed is given, the training",
+    )
+    parser.add_argument(
+        "--train-seed",
+        type=int,
+        default=None,
+        help="seed of the initial weights, the sample order, cage-offset draws and per-step subsets "
+        "only (default: --seed); varies the training without new preprocessing",
+    )
     parser.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:i")
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     parser.add_argument("--workers", type=int, default=2, help="preprocessing processes (one per character)")
@@ -690,6 +703,11 @@ def resolve_config(args: argparse.Namespace, *, defaults: dict, paper: dict) -> 
     return config
 
 
+def training_seed(config: dict) -> int:
+    """The seed of the training itself (initial weights, sample order, draws): --train-seed, else --seed."""
+    return config["seed"] if config.get("train_seed") is None else int(config["train_seed"])
+
+
 def start_run(parser: argparse.ArgumentParser, argv, *, defaults: dict, paper: dict):
     """Parse `argv`, resolve the configuration, join DDP if launched under torchrun, seed, set threads.
 
@@ -697,7 +715,7 @@ def start_run(parser: argparse.ArgumentParser, argv, *, defaults: dict, paper: d
     """
     config = resolve_config(parser.parse_args(argv), defaults=defaults, paper=paper)
     context = setup_distributed(config["device"])
-    seed_everything(config["seed"])
+    seed_everything(training_seed(config))
     if config["threads"]:
         torch.set_num_threads(config["threads"])
     return config, context
@@ -711,7 +729,7 @@ def dataset_options(config: dict, context: DistributedContext) -> dict:
         return TorchOperators.from_numpy(operators, device=device)
 
     return dict(
-        seed=config["seed"],
+        seed=training_seed(config),
         device=context.device,
         operators_to_torch=to_torch,
         k=config["k"],
@@ -845,7 +863,7 @@ def train_and_export(
             work_dir / "best.pt",
         )
 
-    sampler = make_sampler(train_set, context, config["seed"])
+    sampler = make_sampler(train_set, context, training_seed(config))
     budget = config["time_budget_min"] * 60 if config["time_budget_min"] else None
     result = run_epochs(
         model=model,
@@ -865,7 +883,7 @@ def train_and_export(
         title=f"{task}: {len(train_set)} training meshes, {len(val_set)} validation meshes",
         best=best,
         best_key=best_key,
-        seed=config["seed"],
+        seed=training_seed(config),
         time_budget_s=budget,
         on_best=on_best,
     )
