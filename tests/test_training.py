@@ -567,3 +567,21 @@ def test_no_cage_baseline_trains_on_the_mesh_and_only_the_evaluation_takes_its_c
     assert labels.shape == (len(mesh.faces),) and labels.min() >= 0 and labels.max() < 8
     with pytest.raises(ValueError, match="'seg' network trained with a cage|needs a seg"):
         baselines.diffusionnet_nocage_face_labels(mesh.vertices, mesh.faces, work / "skin")
+
+
+def test_the_gradient_clipping_option_reaches_the_optimisation_loop(cache, tmp_path, monkeypatch):
+    from training import train_skin
+
+    seen = {}
+    real_run_epochs = common.run_epochs
+
+    def recording(**options):
+        seen["clip_grad_norm"] = options.get("clip_grad_norm")
+        return real_run_epochs(**options)
+
+    monkeypatch.setattr(common, "run_epochs", recording)
+    base = ["--data-dir", str(cache["data"]), "--split", str(cache["split"])]
+    base += ["--cache-dir", str(cache["pre"]), "--eps", "0.02", "--posed-variants", "1"]
+    base += ["--vertices-per-step", "256", "--epochs", "1", *TINY]
+    train_skin.main([*base, "--work-dir", str(tmp_path / "clipped"), "--clip-grad-norm", "0.5"])
+    assert seen["clip_grad_norm"] == 0.5

@@ -922,6 +922,7 @@ def train_and_export(
         best_key=best_key,
         seed=training_seed(config),
         time_budget_s=budget,
+        clip_grad_norm=config["clip_grad_norm"],
         on_best=on_best,
     )
     summary = {"epochs_done": result["epochs_done"], "stopped_by_time": result["stopped_by_time"]}
