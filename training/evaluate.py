@@ -661,9 +661,10 @@ def training_table(skin_checkpoint=None, seg_checkpoint=None, nocage_checkpoints
         characters = len(characters) if isinstance(characters, list) else characters
         seconds = [training.get(k) for k in ("train_seconds", "preprocess_seconds")]
         seconds = [f"{v:.0f}" if isinstance(v, int | float) else "?" for v in seconds]
+        cage = "none (the mesh)" if hyper.get("no_cage") else hyper.get("cage_faces", "?")
         lines.append(
             f"| {name} | {training.get('epochs_done', '?')} ({training.get('best_epoch', '?')}) | "
-            f"{seconds[0]} | {seconds[1]} | {hyper.get('cage_faces', '?')} | "
+            f"{seconds[0]} | {seconds[1]} | {cage} | "
             f"{characters} / {data.get('train_meshes', '?')} | {where} | {measured} |"
         )
     return "\n".join(lines)
