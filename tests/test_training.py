@@ -139,6 +139,12 @@ def cache(tmp_path_factory):
     return {"data": data_dir, "split": split, "pre": root / "preprocess"}
 
 
+def data_arguments(cache):
+    """The command-line options that point a training script at the test's cache, split and samples."""
+    paths = {"--data-dir": cache["data"], "--split": cache["split"], "--cache-dir": cache["pre"]}
+    return [part for flag, path in paths.items() for part in (flag, str(path))]
+
+
 # ---------------------------------------------------------------------------------------------------
 # losses
 
@@ -328,12 +334,7 @@ def test_skin_training_resumes_exactly_exports_and_numpy_reproduces_it(cache, tm
     from training import train_skin
 
     base = [
-        "--data-dir",
-        str(cache["data"]),
-        "--split",
-        str(cache["split"]),
-        "--cache-dir",
-        str(cache["pre"]),
+        *data_arguments(cache),
         "--eps",
         "0.02",
         "--posed-variants",
@@ -394,12 +395,7 @@ def test_segmentation_training_runs_with_cage_offset_augmentation(cache, tmp_pat
     work = tmp_path / "seg"
     train_seg.main(
         [
-            "--data-dir",
-            str(cache["data"]),
-            "--split",
-            str(cache["split"]),
-            "--cache-dir",
-            str(cache["pre"]),
+            *data_arguments(cache),
             "--work-dir",
             str(work),
             "--train-eps",
@@ -528,8 +524,7 @@ def test_no_cage_baseline_trains_on_the_mesh_and_only_the_evaluation_takes_its_c
     from training.data import augment
     from training.data.character import load_character
 
-    base = ["--data-dir", str(cache["data"]), "--split", str(cache["split"])]
-    base += ["--cache-dir", str(cache["pre"]), "--posed-variants", "1", "--epochs", "1", "--no-cage", *TINY]
+    base = [*data_arguments(cache), "--posed-variants", "1", "--epochs", "1", "--no-cage", *TINY]
     with pytest.raises(ValueError, match="--ship with --no-cage"):
         train_skin.main([*base, "--work-dir", str(tmp_path / "refused"), "--ship"])
     work = tmp_path / "skin_nocage"
@@ -580,8 +575,7 @@ def test_the_gradient_clipping_option_reaches_the_optimisation_loop(cache, tmp_p
         return real_run_epochs(**options)
 
     monkeypatch.setattr(common, "run_epochs", recording)
-    base = ["--data-dir", str(cache["data"]), "--split", str(cache["split"])]
-    base += ["--cache-dir", str(cache["pre"]), "--eps", "0.02", "--posed-variants", "1"]
+    base = [*data_arguments(cache), "--eps", "0.02", "--posed-variants", "1"]
     base += ["--vertices-per-step", "256", "--epochs", "1", *TINY]
     train_skin.main([*base, "--work-dir", str(tmp_path / "clipped"), "--clip-grad-norm", "0.5"])
     assert seen["clip_grad_norm"] == 0.5
