@@ -120,7 +120,8 @@ def generalised_eigenpairs(laplacian, mass, k):
     components the k' smallest eigenvalues are all 0 and their vectors the normalised indicators of the
     k' components of largest mass (a zero eigenspace has no preferred basis; this one is deterministic);
     with fewer, each component's own smallest eigenpairs are merged. Lanczos on the whole matrix converges
-    slowly on such a cluster of zero eigenvalues (minutes for a 20K-vertex mesh of 30 parts).
+    slowly on such a cluster of zero eigenvalues (70 to 160 s for a 6K to 8K-vertex character of many
+    parts, measured on a loaded 2-core machine).
     """
     c = laplacian.shape[0]
     if k < 1:
@@ -160,10 +161,7 @@ def _connected_eigenpairs(laplacian, mass, k):
     when c <= max(k + 1, 400) (shift-invert Lanczos needs k < c and is slower than dense there);
     otherwise scipy's eigsh in shift-invert mode about a small negative shift, retried with a tenfold
     larger shift when the factorisation or the iteration fails (as DiffusionNet's reference grows its
-    regularisation). The first try gives the eigenpairs of L itself; a retry solves for
-    L + shift * mean(mass) * I (shift 1e-7 to 1e-4), which only a degenerate surface (a soup with
-    slivers) needs, and reports the Rayleigh quotients of L on the vectors it finds; cages pass on the
-    first try.
+    regularisation). The eigenvalues are those of L itself (no regularisation is added to L).
     """
     c = laplacian.shape[0]
     if c <= max(k + 1, 400):
@@ -171,15 +169,11 @@ def _connected_eigenpairs(laplacian, mass, k):
         evals, evecs = evals[:k], evecs[:, :k]
     else:
         mass_matrix = scipy.sparse.diags(mass).tocsc()
-        identity = scipy.sparse.identity(c, format="csc")
+        operator = laplacian.tocsc()
         shift = _EIGSH_SHIFT
         for attempt in range(_EIGSH_MAX_RETRIES + 1):
-            # L - sigma M with sigma < 0 is positive definite, but on a mesh with many components (a
-            # soup) and slivers its factor can still be numerically singular where the mass is tiny: the
-            # retries also add shift * mean(mass) * I to L, as DiffusionNet's reference adds eps * I.
-            operator = laplacian if attempt == 0 else laplacian + shift * mass.mean() * identity
-            operator = operator.tocsc()
             try:
+                # L - sigma M with sigma < 0 is positive definite, so the factorisation exists
                 evals, evecs = scipy.sparse.linalg.eigsh(operator, k=k, M=mass_matrix, sigma=-shift)
                 if np.all(np.isfinite(evals)) and np.all(np.isfinite(evecs)):
                     break
@@ -191,9 +185,6 @@ def _connected_eigenpairs(laplacian, mass, k):
                     f"eigsh failed {attempt + 1} times (last: {failure}); the cage may be degenerate"
                 )
             shift *= 10.0
-        if attempt > 0:  # the eigenvalues of L itself on these vectors: their Rayleigh quotients
-            stiffness = np.einsum("ij,ij->j", evecs, laplacian @ evecs)
-            evals = stiffness / np.einsum("ij,i,ij->j", evecs, mass, evecs)
         order = np.argsort(evals)
         evals, evecs = evals[order], evecs[:, order]
     return np.clip(evals, 0.0, None), np.ascontiguousarray(evecs)

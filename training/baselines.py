@@ -505,13 +505,6 @@ def mesh_surface(vertices, faces):
     return vertices[used_ids], compact[faces], surface_index
 
 
-def _mesh_operators(vertices, faces, k):
-    """`CageOperators` of the mesh itself (the surface the no-cage network was trained on)."""
-    from cagenet_engine import CageOperators
-
-    return CageOperators.compute(vertices, faces, k=k)
-
-
 def diffusionnet_nocage_weights(vertices, faces, skeleton, checkpoint):
     """Skinning weights of the paper's baseline: DiffusionNet run on the mesh itself, without a cage.
 
@@ -535,8 +528,8 @@ def diffusionnet_nocage_weights(vertices, faces, skeleton, checkpoint):
     interior cannot be built on this mesh, with the error in `messages`. `info` holds the number of zero
     eigenvalues (below 1e-6) of the mesh Laplacian.
     """
+    from cagenet_engine import CageOperators, volumetric_bone_distance
     from cagenet_engine import network as engine_network
-    from cagenet_engine import volumetric_bone_distance
     from cagenet_engine.pipeline import softmax_rows, trained_option
 
     vertices = _check_points(vertices)
@@ -546,7 +539,7 @@ def diffusionnet_nocage_weights(vertices, faces, skeleton, checkpoint):
     start = time.perf_counter()
     try:
         surface_vertices, surface_faces, surface_index = mesh_surface(vertices, faces)
-        operators = _mesh_operators(surface_vertices, surface_faces, net.k)
+        operators = CageOperators.compute(surface_vertices, surface_faces, k=net.k)
         distance = volumetric_bone_distance(surface_vertices, surface_faces, skeleton, resolution=resolution)
         vertex_features, pair_features = engine_network.skin_features(
             operators, surface_vertices, skeleton, distance
@@ -565,12 +558,13 @@ def diffusionnet_nocage_face_labels(vertices, faces, checkpoint):
     HKS of the mesh's own eigenpairs, SegNet on the mesh vertices, face logits = mean of its corners'.
     Raises ValueError (bad mesh or checkpoint) or the operators' error on a mesh they cannot handle.
     """
+    from cagenet_engine import CageOperators
     from cagenet_engine import network as engine_network
 
     vertices = _check_points(vertices)
     faces = _check_faces(faces, len(vertices))
     net = _nocage_network(checkpoint, ("seg",))
     surface_vertices, surface_faces, surface_index = mesh_surface(vertices, faces)
-    operators = _mesh_operators(surface_vertices, surface_faces, net.k)
+    operators = CageOperators.compute(surface_vertices, surface_faces, k=net.k)
     logits = net(operators, engine_network.segmentation_features(operators))[surface_index]
     return logits[faces].mean(axis=1).argmax(axis=1).astype(np.int64)

@@ -163,6 +163,13 @@ def split_characters(cache_dir, split_path, subset="test", only=None):
 # ------------------------------------------------------------------------------------------- methods
 
 
+def _has_checkpoint(name) -> bool:
+    """Whether the checkpoint 'NAME' (NAME.npz + NAME.json) has its weights file."""
+    from cagenet_engine.checkpoint import checkpoint_paths
+
+    return checkpoint_paths(name)[0].is_file()
+
+
 def run_skin_method(method, mesh, skeleton, options):
     """One skinning method on one mesh -> `training.baselines.BaselineResult` ((n,B) weights)."""
     if method in ("bone_heat", "bone_heat_merged"):
@@ -176,7 +183,7 @@ def run_skin_method(method, mesh, skeleton, options):
         return baselines.bbw_weights(mesh.vertices, mesh.faces, skeleton, timeout=options["bbw_timeout"])
     if method == "nocage":
         checkpoint = Path(str(options["nocage_skin_checkpoint"]))
-        if not checkpoint.with_suffix(".npz").is_file():
+        if not _has_checkpoint(checkpoint):
             raise MethodUnavailable(f"no no-cage checkpoint at {checkpoint}.npz (train_skin.py --no-cage)")
         return baselines.diffusionnet_nocage_weights(mesh.vertices, mesh.faces, skeleton, checkpoint)
     if method in ("ours", "ours_addon"):
@@ -326,7 +333,7 @@ def evaluate_segmentation(characters, split, args):
     humanoids = set(split.get("humanoid", []))
     methods = list(args.seg_methods)
     nocage_checkpoint = Path(str(args.nocage_seg_checkpoint))
-    if "nocage" in methods and not nocage_checkpoint.with_suffix(".npz").is_file():
+    if "nocage" in methods and not _has_checkpoint(nocage_checkpoint):
         print(f"segmentation (nocage): not run (no {nocage_checkpoint}.npz; train_seg.py --no-cage)")
         methods.remove("nocage")
     for relative_path, cache_file in characters:
@@ -637,7 +644,7 @@ def training_table(skin_checkpoint=None, seg_checkpoint=None, nocage_checkpoints
         "| training characters / meshes | hardware | validation |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    present = [(n, c) for n, c in nocage_checkpoints if Path(str(c)).with_suffix(".npz").is_file()]
+    present = [(n, c) for n, c in nocage_checkpoints if _has_checkpoint(c)]
     for name, checkpoint in (
         ("skin", skin_checkpoint or DEFAULT_SKIN_CHECKPOINT),
         ("seg", seg_checkpoint or DEFAULT_SEG_CHECKPOINT),

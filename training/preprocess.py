@@ -273,6 +273,7 @@ def preprocess_character(character_path: Path, options: PreprocessOptions, cache
         an empty list for a segmentation run on a character without segmentation labels.
     """
     from cagenet_engine import CageBinding, CageOperators, network, volumetric_bone_distance
+    from training.baselines import mesh_surface
     from training.data.character import load_character
 
     character_path = Path(character_path)
@@ -311,8 +312,6 @@ def preprocess_character(character_path: Path, options: PreprocessOptions, cache
             started = time.perf_counter()
             mesh = variant.mesh
             if on_mesh:
-                from training.baselines import mesh_surface
-
                 cage_vertices, cage_faces, surface_index = mesh_surface(
                     np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
                 )
