@@ -352,3 +352,33 @@ def test_segmentation_tables_keep_the_methods_apart_and_the_target_reads_ours_on
     assert "| x | 80.0 | 80.0 | 80.0 | 30.0 | 30.0 | 30.0 |" in table
     targets = evaluate.targets_section([], rows)
     assert "clean 80.0%; soup 80.0%; soup_flipped 80.0%" in targets
+
+
+def test_segmentation_goes_on_with_the_other_method_when_one_has_no_checkpoint(tmp_path):
+    pytest.importorskip("torch")
+    from test_training import synthetic_character  # a rigged humanoid the segment labeller accepts
+
+    from training import model
+
+    cache = tmp_path / "cache"
+    save_character(synthetic_character(0), cache / "figure.npz")
+    index = {"toys/figure.glb": {"status": "ok", "cache_file": "figure.npz"}}
+    (cache / "index.json").write_text(json.dumps(index))
+    split = tmp_path / "split.json"
+    names = {"train": [], "validation": [], "test": ["toys/figure.glb"], "hard_surface": []}
+    split.write_text(json.dumps({**names, "humanoid": ["toys/figure.glb"]}))
+    label = {"training": {"untrained": True, "hyper_parameters": {"no_cage": True}}}
+    model.export_checkpoint(model.SegNet(k=8), tmp_path / "nocage_seg", label)
+    out = tmp_path / "out"
+    evaluate.main(
+        [
+            *("--cache", str(cache), "--split", str(split), "--out", str(out)),
+            *("--methods", "nearest_bone", "--variants", "clean"),
+            *("--seg-checkpoint", str(tmp_path / "missing")),
+            *("--nocage-seg-checkpoint", str(tmp_path / "nocage_seg")),
+        ]
+    )
+    rows = [json.loads(line) for line in (out / "segmentation.jsonl").read_text().splitlines()]
+    # ours has no checkpoint and is dropped; the no-cage net is still measured on every variant
+    expected = [("nocage", variant) for variant in sorted(evaluate.SEG_VARIANTS)]
+    assert sorted((r["method"], r["variant"]) for r in rows) == expected

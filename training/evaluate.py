@@ -347,7 +347,7 @@ def evaluate_segmentation(characters, split, args):
         target = target_face_labels(labels.vertex_labels, character.faces)
         for variant in SEG_VARIANTS:
             mesh = make_variant(character, variant, variant_rng(relative_path, variant, args.seed))
-            for method in methods:
+            for method in list(methods):  # a copy: a method without a checkpoint leaves `methods`
                 if (relative_path, variant, method) in done:
                     continue
                 start = time.perf_counter()
