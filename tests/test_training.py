@@ -579,3 +579,24 @@ def test_the_gradient_clipping_option_reaches_the_optimisation_loop(cache, tmp_p
     base += ["--vertices-per-step", "256", "--epochs", "1", *TINY]
     train_skin.main([*base, "--work-dir", str(tmp_path / "clipped"), "--clip-grad-norm", "0.5"])
     assert seen["clip_grad_norm"] == 0.5
+
+
+def test_a_soup_keeps_the_voxel_bone_distances_of_its_mesh():
+    # what the no-cage baseline still has on a soup: the voxelisation sees the same triangles
+    from cagenet_engine import volumetric_bone_distance
+    from training.baselines import mesh_surface
+    from training.data import augment
+
+    character = synthetic_character(1)
+    skeleton, _ = character.skeleton(deform_only=True)
+    mesh = augment.WildMesh.from_character(character)
+    soup = augment.triangle_soup(mesh)
+    distances = {}
+    for name, variant in (("mesh", mesh), ("soup", soup)):
+        vertices, faces, surface_index = mesh_surface(variant.vertices, variant.faces)
+        distances[name] = volumetric_bone_distance(vertices, faces, skeleton, resolution=32)[surface_index]
+    assert len(soup.vertices) > len(mesh.vertices)
+    by_source = np.zeros((len(character.vertices), skeleton.n_bones), np.float32)
+    by_source[mesh.source_vertex] = distances["mesh"]
+    # every soup vertex (three or more per mesh vertex) has exactly its source vertex's distances
+    np.testing.assert_array_equal(distances["soup"], by_source[soup.source_vertex])
