@@ -44,7 +44,7 @@ def load_index(cache_dir):
     return json.loads(path.read_text()) if path.is_file() else {}
 
 
-def _summary(character):
+def summary(character):
     return {
         "n_vertices": character.n_vertices,
         "n_faces": int(len(character.faces)),
@@ -79,7 +79,7 @@ def _load_one(data_dir, relative_path, output, max_actions, frames_per_action):
         print(json.dumps({"status": "failed", "reason": str(error)}))
         return
     save_character(character, output)
-    print(json.dumps({"status": "ok", **_summary(character)}))
+    print(json.dumps({"status": "ok", **summary(character)}))
 
 
 def build_cache(data_dir, cache_dir, *, max_actions=16, frames_per_action=8, timeout=600, log=print):
