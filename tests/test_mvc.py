@@ -354,10 +354,18 @@ def test_agrees_with_the_literal_jsw_formula_at_generic_points(backend):
 def test_numba_kernel_matches_the_numpy_reference(cage_name):
     V, F = CAGES[cage_name]()
     inside, outside = random_points(cage_name, np.random.default_rng(10), n=100)
-    for points, atol in ((inside, 1e-13), (outside, 1e-10)):  # outside, rows cancel: less well conditioned
+    # The kernel and the reference sum the same terms in another order, and whether the compiler fuses
+    # multiply-adds depends on the processor, so they agree to rounding, not bit for bit. The error is
+    # measured relative to each row's scale (the sum of its absolute coordinates: a mapped value is bounded
+    # by it times the largest cage value). Inside, rows are convex combinations and agree to ~1e-15;
+    # outside, rows with negative coordinates cancel and agree to ~1e-11 (seen up to 3.6e-11). Both bounds
+    # are far below what the float32 weights the pipeline returns can resolve (6e-8).
+    for points, tolerance in ((inside, 1e-12), (outside, 1e-8)):
         fast = mean_value_coordinates(points, V, F, backend="numba")
         reference = mean_value_coordinates(points, V, F, backend="numpy")
-        np.testing.assert_allclose(fast, reference, rtol=0, atol=atol)
+        row_scale = np.abs(reference).sum(axis=1)
+        relative = np.abs(fast - reference).max(axis=1) / row_scale
+        assert relative.max() <= tolerance, (cage_name, float(relative.max()))
 
 
 def test_arc_ratio_polynomial_matches_numpy_arcsine():
