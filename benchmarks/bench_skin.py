@@ -32,9 +32,9 @@ from cagenet_engine.cage import build_cage  # noqa: E402
 from cagenet_engine.checkpoint import save_checkpoint  # noqa: E402
 from cagenet_engine.mesh import normalise_unit_box  # noqa: E402
 from cagenet_engine.mvc import CageBinding  # noqa: E402
-from cagenet_engine.network import default_architecture, input_metadata, parameter_shapes  # noqa: E402
 from cagenet_engine.pipeline import UntrainedCheckpointWarning, skin_weights  # noqa: E402
 from cagenet_engine.skeleton import Skeleton  # noqa: E402
+from cagenet_engine.specification import default_architecture, input_metadata, parameter_shapes  # noqa: E402
 
 RINGS, SEGMENTS = 16, 20  # capsule resolution: 302 vertices per body part
 

@@ -46,12 +46,12 @@ def write_untrained_checkpoint(path, kind, seed):
     -------
     Path of the .npz
     """
-    from cagenet_engine import checkpoint, network
+    from cagenet_engine import checkpoint, specification
 
-    architecture = network.default_architecture(kind)
+    architecture = specification.default_architecture(kind)
     rng = np.random.default_rng(seed)
     arrays = {}
-    for name, shape in network.parameter_shapes(kind, architecture).items():
+    for name, shape in specification.parameter_shapes(kind, architecture).items():
         if name.endswith("diffusion_time"):
             arrays[name] = rng.uniform(1e-3, 1e-1, shape)
         elif name.endswith("bias"):
@@ -61,7 +61,7 @@ def write_untrained_checkpoint(path, kind, seed):
     metadata = {
         "kind": kind,
         "architecture": architecture,
-        "input": network.input_metadata(kind, k=32),  # fewer eigenpairs than the paper: fast tests
+        "input": specification.input_metadata(kind, k=32),  # fewer eigenpairs than the paper: fast tests
         "training": {
             "untrained": True,
             "note": f"seeded random parameters (seed {seed}) for add-on tests only",

@@ -6,7 +6,7 @@ loaded with allow_pickle=False) and `NAME.json`:
     {
       "format_version": 1,
       "kind": "seg" | "skin" | "skin_fixed",
-      "architecture": {"trunk": {...}, "head": {...} | null},   (network.default_architecture)
+      "architecture": {"trunk": {...}, "head": {...} | null},   (specification.default_architecture)
       "input": {"vertex_features": [...], "pair_features": [...], "k": 128, "hks_times": [...]},
       "training": {...},   (free-form: data, epochs, seed, git commit, "untrained"/"smoke" labels)
       "metrics": {...}     (free-form: validation figures)
@@ -28,12 +28,11 @@ from pathlib import Path
 
 import numpy as np
 
+from . import specification
+from .specification import CheckpointError
+
 FORMAT_VERSION = 1
 REQUIRED_METADATA = ("format_version", "kind", "architecture", "input", "training", "metrics")
-
-
-class CheckpointError(ValueError):
-    """A checkpoint file that is missing, unreadable, or does not match this version of the code."""
 
 
 def checkpoint_paths(path) -> tuple[Path, Path]:
@@ -48,8 +47,6 @@ def validate_checkpoint(arrays: dict, metadata: dict, *, kind: str | None = None
 
     `kind`, when given, is the model kind the caller needs.
     """
-    from . import network  # network imports this module at load time
-
     if not isinstance(metadata, dict):
         raise CheckpointError(f"metadata: expected a JSON object, got {type(metadata).__name__}")
     missing = [key for key in REQUIRED_METADATA if key not in metadata]
@@ -62,13 +59,13 @@ def validate_checkpoint(arrays: dict, metadata: dict, *, kind: str | None = None
             f"format_version {metadata['format_version']!r} is not supported (this code reads "
             f"{FORMAT_VERSION}); re-export the checkpoint with this version of training/model.py"
         )
-    if metadata["kind"] not in network.KINDS:
-        raise CheckpointError(f"kind {metadata['kind']!r} is unknown; expected one of {network.KINDS}")
+    if metadata["kind"] not in specification.KINDS:
+        raise CheckpointError(f"kind {metadata['kind']!r} is unknown; expected one of {specification.KINDS}")
     if kind is not None and metadata["kind"] != kind:
         raise CheckpointError(
             f"checkpoint kind is {metadata['kind']!r}, but a {kind!r} network was asked for"
         )
-    expected = network.parameter_shapes(metadata["kind"], metadata["architecture"])
+    expected = specification.parameter_shapes(metadata["kind"], metadata["architecture"])
     missing_arrays = sorted(set(expected) - set(arrays))
     extra_arrays = sorted(set(arrays) - set(expected))
     if missing_arrays or extra_arrays:
@@ -85,7 +82,7 @@ def validate_checkpoint(arrays: dict, metadata: dict, *, kind: str | None = None
             raise CheckpointError(f"array {name!r}: dtype {array.dtype}, expected float32 or float64")
         if not np.all(np.isfinite(array)):
             raise CheckpointError(f"array {name!r}: holds NaN or inf")
-    network.check_input_metadata(metadata["kind"], metadata)
+    specification.check_input_metadata(metadata["kind"], metadata)
 
 
 def save_checkpoint(path, arrays: dict, metadata: dict) -> tuple[Path, Path]:

@@ -1,7 +1,8 @@
 """DiffusionNet on the cage, numpy inference: segmentation and any-skeleton skinning networks.
 
-One specification, implemented twice: here in numpy (inference, no torch) and in `training/model.py`
-in torch (training). Both use the parameter names and shapes of `parameter_shapes`, which are the torch
+One specification (`cagenet_engine.specification`: kinds, feature names, architectures), implemented
+twice: here in numpy (inference, no torch) and in `training/model.py` in torch (training). Both use the
+parameter names and shapes of `specification.parameter_shapes`, which are the torch
 `state_dict` names, so one checkpoint (`cagenet_engine.checkpoint`) loads into either.
 
 The DiffusionNet trunk (Sharp et al. 2022), on per-vertex features x (c, C_in):
@@ -37,172 +38,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from .checkpoint import CheckpointError, load_checkpoint
+from .checkpoint import load_checkpoint
 from .operators import HKS_TIMES, CageOperators, heat_kernel_signature, perpendicular_axes
 from .skeleton import Skeleton
-
-KINDS = ("seg", "skin", "skin_fixed")
-MIN_DIFFUSION_TIME = 1e-8
-
-VERTEX_FEATURE_NAMES = (
-    ("x", "y", "z")  # cage vertex position in the operators' unit-sphere frame
-    + tuple(f"hks_{i}" for i in range(len(HKS_TIMES)))  # HKS at the default 16 times
-    + ("bone_distance_min", "bone_distance_mean", "bone_distance_std")  # volumetric distance over bones
-)
-
-PAIR_FEATURE_NAMES = (
-    "distance",  # volumetric distance from the vertex to the bone (features.py units)
-    "distance_above_min",  # distance - min over bones of the vertex's distance
-    "log_distance_ratio",  # log((distance + 0.01) / (min distance + 0.01))
-    "inverse_rank",  # 1 / (1 + rank of the bone by distance at this vertex), 1 for the closest bone
-    "euclidean",  # Euclidean distance to the bone segment, unit-sphere frame
-    "offset_x",  # vertex -> closest point on the bone, in the bone frame (see bone_frames)
-    "offset_y",  # along the bone
-    "offset_z",
-    "axial",  # projection parameter of the vertex on the bone line, in bone lengths, clipped to [-1, 2]
-    "radial",  # distance from the bone's infinite line, unit-sphere frame
-    "bone_length",  # unit-sphere frame
-    "relative_depth",  # depth in the hierarchy / max depth of the skeleton (0 when it is flat)
-    "is_leaf",  # 1 when the bone has no children
-    "is_root",  # 1 when the bone has no parent
+from .specification import (
+    DISTANCE_PRIOR_FEATURE,
+    MIN_DIFFUSION_TIME,
+    CheckpointError,
 )
 
 _DISTANCE_FLOOR = 0.01
-DISTANCE_PRIOR_FEATURE = PAIR_FEATURE_NAMES.index("distance")
-# Initial slope of the skin net's distance prior (logit -= exp(distance_log_scale) * distance). The
-# parameter-free softmax(-P @ distance / T) reaches validation L1 0.524 at T = 0.003 (KL 4.5) and KL 0.70
-# at T = 0.03 (L1 0.73); the head MLP alone never learned slopes of 30 to 300 per unit distance. Starting
-# at the KL-friendly T = 0.03 trained best (docs/TRAINING.md); 0.003 and 0.01 did worse.
-DISTANCE_PRIOR_INITIAL_SCALE = 1.0 / 0.03
 _HEAD_CHUNK_FLOATS = 2_000_000  # (c, bones per chunk, hidden) floats held at once by the skin head
-
-
-# ----------------------------------------------------------------------------------------------------
-# Architecture: defaults and parameter shapes
-
-
-def default_architecture(kind: str, *, n_fixed_bones: int | None = None) -> dict:
-    """The CageNet architecture of a model kind, as stored in checkpoint metadata["architecture"].
-
-    seg: width 64, 4 blocks, 16 HKS inputs, 8 classes. skin: width 128, 4 blocks, 22 vertex features,
-    embedding 64, head hidden (64, 64) over 14 pair features. skin_fixed: width 128, 4 blocks,
-    3 + B_fixed inputs, B_fixed outputs (`n_fixed_bones` required).
-    """
-    if kind == "seg":
-        return {"trunk": _trunk(len(HKS_TIMES), 64, 8), "head": None}
-    if kind == "skin":
-        return {
-            "trunk": _trunk(len(VERTEX_FEATURE_NAMES), 128, 64),
-            "head": {"pair_features": len(PAIR_FEATURE_NAMES), "hidden": [64, 64], "distance_prior": True},
-        }
-    if kind == "skin_fixed":
-        if not n_fixed_bones or n_fixed_bones < 1:
-            raise ValueError("n_fixed_bones: the fixed-skeleton net needs the number of bones B_fixed >= 1")
-        return {"trunk": _trunk(3 + n_fixed_bones, 128, n_fixed_bones), "head": None}
-    raise ValueError(f"kind: expected one of {KINDS}, got {kind!r}")
-
-
-def _trunk(in_features, width, out_features):
-    return {
-        "in_features": in_features,
-        "width": width,
-        "n_blocks": 4,
-        "mlp_hidden": [width, width],
-        "out_features": out_features,
-        "dropout": 0.5,
-    }
-
-
-def parameter_shapes(kind: str, architecture: dict) -> dict[str, tuple[int, ...]]:
-    """{parameter name: shape} of a model: the torch state_dict of training/model.py, the checkpoint arrays.
-
-    Raises CheckpointError when `architecture` is malformed for `kind`.
-    """
-    if kind not in KINDS:
-        raise CheckpointError(f"kind: expected one of {KINDS}, got {kind!r}")
-    try:
-        trunk = architecture["trunk"]
-        c_in, width, n_blocks = int(trunk["in_features"]), int(trunk["width"]), int(trunk["n_blocks"])
-        hidden, c_out = [int(h) for h in trunk["mlp_hidden"]], int(trunk["out_features"])
-        head = architecture["head"]
-        if (head is None) != (kind != "skin"):
-            needs = "needs" if kind == "skin" else "has no"
-            raise CheckpointError(f"architecture: kind {kind!r} {needs} a head")
-        head_sizes = None if head is None else [int(head["pair_features"]), *map(int, head["hidden"])]
-        distance_prior = head is not None and bool(head.get("distance_prior", False))
-    except (KeyError, TypeError, ValueError) as error:
-        raise CheckpointError(
-            f"architecture: malformed ({error!r}); expected the form of default_architecture"
-        ) from None
-    if min([c_in, width, n_blocks, c_out] + hidden + (head_sizes or [1])) < 1:
-        raise CheckpointError(f"architecture: sizes must be positive, got {architecture}")
-    shapes = {"trunk.first_lin.weight": (width, c_in), "trunk.first_lin.bias": (width,)}
-    for block in range(n_blocks):
-        prefix = f"trunk.blocks.{block}"
-        shapes[f"{prefix}.diffusion.diffusion_time"] = (width,)
-        shapes[f"{prefix}.gradient_features.A_re.weight"] = (width, width)
-        shapes[f"{prefix}.gradient_features.A_im.weight"] = (width, width)
-        shapes.update(_mlp_shapes(f"{prefix}.mlp", [3 * width] + hidden + [width]))
-    shapes["trunk.last_lin.weight"] = (c_out, width)
-    shapes["trunk.last_lin.bias"] = (c_out,)
-    if head_sizes is not None:
-        shapes.update(_mlp_shapes("head", [c_out + head_sizes[0]] + head_sizes[1:] + [1]))
-    if distance_prior:
-        shapes["distance_log_scale"] = (1,)
-    return shapes
-
-
-def _mlp_shapes(prefix, sizes):
-    shapes = {}
-    for layer, (size_in, size_out) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
-        shapes[f"{prefix}.layers.{layer}.weight"] = (size_out, size_in)
-        shapes[f"{prefix}.layers.{layer}.bias"] = (size_out,)
-    return shapes
-
-
-def input_metadata(kind: str, *, k: int = 128, fixed_bone_names=None) -> dict:
-    """metadata["input"] of a kind: the feature names, eigenpairs k and HKS times of its inputs."""
-    if kind == "seg":
-        vertex, pair = [f"hks_{i}" for i in range(len(HKS_TIMES))], []
-    elif kind == "skin":
-        vertex, pair = list(VERTEX_FEATURE_NAMES), list(PAIR_FEATURE_NAMES)
-    elif kind == "skin_fixed":
-        if not fixed_bone_names:
-            raise ValueError("fixed_bone_names: the fixed-skeleton net needs its bones' names, in order")
-        vertex, pair = ["x", "y", "z"] + [f"distance:{name}" for name in fixed_bone_names], []
-    else:
-        raise ValueError(f"kind: expected one of {KINDS}, got {kind!r}")
-    metadata = {
-        "vertex_features": vertex, "pair_features": pair, "k": int(k), "hks_times": HKS_TIMES.tolist()
-    }
-    if kind == "skin_fixed":
-        metadata["fixed_bones"] = list(fixed_bone_names)
-    return metadata
-
-
-def check_input_metadata(kind: str, metadata: dict) -> None:
-    """Raise CheckpointError unless metadata["input"] describes inputs this code builds for `kind`."""
-    stored = metadata.get("input")
-    if not isinstance(stored, dict):
-        raise CheckpointError("metadata: missing 'input' (feature names, k, hks_times)")
-    fixed = stored.get("fixed_bones") if kind == "skin_fixed" else None
-    if kind == "skin_fixed" and not fixed:
-        raise CheckpointError("metadata input: a skin_fixed checkpoint needs 'fixed_bones' (bone names)")
-    expected = input_metadata(kind, fixed_bone_names=fixed)
-    for key in ("vertex_features", "pair_features"):
-        if list(stored.get(key, [])) != expected[key]:
-            raise CheckpointError(
-                f"metadata input {key}: the checkpoint was trained on {stored.get(key)}, this code builds "
-                f"{expected[key]}; retrain or use a matching version of the engine"
-            )
-    if not isinstance(stored.get("k"), int) or stored["k"] < 1:
-        raise CheckpointError(f"metadata input k: expected a positive int, got {stored.get('k')!r}")
-    if kind == "seg" or kind == "skin":
-        times = np.asarray(stored.get("hks_times", []), dtype=np.float64)
-        if times.shape != HKS_TIMES.shape or not np.allclose(times, HKS_TIMES, rtol=1e-9):
-            raise CheckpointError(
-                f"metadata input hks_times: expected {HKS_TIMES.tolist()}, got {times.tolist()}"
-            )
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -37,8 +37,7 @@ from .network import (
 )
 from .operators import CageOperators
 from .skeleton import Skeleton
-
-SEGMENT_LABELS = ("head", "torso", "upper_arm", "lower_arm", "hand", "upper_leg", "lower_leg", "foot")
+from .specification import SEGMENT_LABELS
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
 DEFAULT_SKIN_CHECKPOINT = CHECKPOINT_DIR / "skin"
@@ -52,8 +51,9 @@ RIGGING_MAX_INFLUENCES = 4
 RIGGING_PRUNE_THRESHOLD = 0.01
 
 # A bone lying entirely outside the mesh's bounding box grown by this much on every side (unit-box units,
-# i.e. 10% of the mesh's longest side) is refused: such a rig is almost always in another frame or
-# scale than the mesh (unapplied object transforms), and skinning to it would be silently wrong.
+# i.e. 10% of the mesh's longest side) cannot take weight and is refused (`bones_outside_mesh` finds such
+# bones so a caller can leave them out). When most bones, or the chain the mesh hangs on, lie outside,
+# the rig is in another frame or scale than the mesh (unapplied object transforms): refused as such.
 BONE_BOX_PADDING = 0.1
 
 # Share of the whole call each stage takes (benchmarks/bench_skin.py: 21K vertices, 52 bones, 6K-vertex
@@ -214,18 +214,84 @@ def _segments_outside_box(heads: np.ndarray, tails: np.ndarray, low: np.ndarray,
     return t_enter > t_leave
 
 
-def _refuse_bones_far_outside(skeleton: Skeleton, V_unit: np.ndarray) -> None:
+def _bones_outside(unit_skeleton: Skeleton, V_unit: np.ndarray) -> np.ndarray:
+    """(B,) bool: bones with no point inside the unit-box mesh's bounding box grown by BONE_BOX_PADDING."""
     low = V_unit.min(axis=0) - BONE_BOX_PADDING
     high = V_unit.max(axis=0) + BONE_BOX_PADDING
-    outside = _segments_outside_box(skeleton.heads, skeleton.tails, low, high)
-    if outside.any():
-        names = [skeleton.names[b] for b in np.flatnonzero(outside)]
-        listed = ", ".join(repr(name) for name in names[:5]) + (" ..." if len(names) > 5 else "")
+    return _segments_outside_box(unit_skeleton.heads, unit_skeleton.tails, low, high)
+
+
+def _listed(skeleton: Skeleton, bones) -> str:
+    names = [skeleton.names[b] for b in bones]
+    return ", ".join(repr(name) for name in names[:5]) + (" ..." if len(names) > 5 else "")
+
+
+def _refuse_other_frame(skeleton: Skeleton, outside: np.ndarray) -> None:
+    """Raise ValueError when the bones outside the mesh say the skeleton is in another frame than the mesh.
+
+    That is when most bones lie outside, or when a bone outside has a parent and carries bones that lie
+    inside (the chain the mesh hangs on leaves the mesh). A few outside bones that are leaves of that
+    chain (IK pole targets, controls, props) or roots (a root bone at the origin below the feet) are not.
+    """
+    inside_below = np.zeros(skeleton.n_bones, dtype=bool)  # some descendant lies inside the box
+    for bone in np.argsort(-skeleton.depths(), kind="stable"):
+        parent = skeleton.parents[bone]
+        if parent >= 0:
+            inside_below[parent] |= inside_below[bone] | ~outside[bone]
+    on_chain = np.flatnonzero(outside & inside_below & (skeleton.parents >= 0))
+    n_outside = int(outside.sum())
+    if 2 * n_outside <= skeleton.n_bones and len(on_chain) == 0:
+        return
+    reason = (
+        f", and bones inside the mesh hang from {_listed(skeleton, on_chain)}"
+        if 2 * n_outside <= skeleton.n_bones
+        else ""
+    )
+    raise ValueError(
+        f"{n_outside} of {skeleton.n_bones} bones lie entirely outside the mesh's bounding box grown by "
+        f"{BONE_BOX_PADDING:.0%} of its size ({_listed(skeleton, np.flatnonzero(outside))}){reason}: the "
+        "armature and the mesh are not in the same frame. Pass bone heads and tails in the mesh's "
+        "coordinates (apply the object transforms), or remove bones that do not belong to this mesh"
+    )
+
+
+def bones_outside_mesh(vertices, skeleton: Skeleton) -> np.ndarray:
+    """(B,) bool: the bones that lie entirely outside the mesh's bounding box grown by BONE_BOX_PADDING.
+
+    Such bones cannot take weight; `skin_weights` refuses them, so a caller leaves them out (the add-on
+    does, with a warning). IK pole targets, controls and prop helpers are the usual ones.
+
+    Parameters
+    ----------
+    vertices : (n,3) array-like of float, the mesh (every part) in the skeleton's frame.
+    skeleton : Skeleton with B bones.
+
+    Raises
+    ------
+    ValueError
+        The skeleton as a whole is in another frame than the mesh: most bones outside, or a bone outside
+        that bones inside hang from (and that is not a root). Bad vertices or a non-Skeleton.
+    """
+    if not isinstance(skeleton, Skeleton):
         raise ValueError(
-            f"{len(names)} of {skeleton.n_bones} bones lie entirely outside the mesh's bounding box grown by "
-            f"{BONE_BOX_PADDING:.0%} of its size ({listed}): the armature and the mesh are not in the same "
-            "frame. Pass bone heads and tails in the mesh's coordinates (apply the object transforms), or "
-            "remove bones that do not belong to this mesh"
+            f"skeleton must be a cagenet_engine.Skeleton(names, heads, tails, parents), got "
+            f"{type(skeleton).__name__}"
+        )
+    V_unit, transform = normalise_unit_box(vertices)
+    outside = _bones_outside(skeleton.transformed(transform), V_unit)
+    _refuse_other_frame(skeleton, outside)
+    return outside
+
+
+def _refuse_bones_far_outside(skeleton: Skeleton, V_unit: np.ndarray) -> None:
+    outside = _bones_outside(skeleton, V_unit)
+    _refuse_other_frame(skeleton, outside)
+    if outside.any():
+        raise ValueError(
+            f"{int(outside.sum())} of {skeleton.n_bones} bones lie entirely outside the mesh's bounding box "
+            f"grown by {BONE_BOX_PADDING:.0%} of its size ({_listed(skeleton, np.flatnonzero(outside))}): "
+            "they cannot take weight (IK pole targets, controls and helpers often lie outside the mesh); "
+            "leave them out of the skeleton (`bones_outside_mesh` finds them)"
         )
 
 

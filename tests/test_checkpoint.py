@@ -12,7 +12,8 @@ from cagenet_engine.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
-from cagenet_engine.network import default_architecture, input_metadata, load_network, parameter_shapes
+from cagenet_engine.network import load_network
+from cagenet_engine.specification import default_architecture, input_metadata, parameter_shapes
 
 
 def random_checkpoint(kind="seg", seed=0, **input_options):
@@ -175,3 +176,16 @@ def test_save_refuses_what_load_would_refuse(tmp_path):
 
 def test_checkpoint_error_is_a_value_error():
     assert issubclass(CheckpointError, ValueError)
+
+
+def test_checkpoint_reader_does_not_import_the_networks():
+    """The specification lives in its own module, so reading a checkpoint needs no network code (no cycle)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, cagenet_engine.checkpoint\n"
+        "print('cagenet_engine.network' in sys.modules, 'cagenet_engine.specification' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["False", "True"]

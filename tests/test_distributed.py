@@ -18,8 +18,9 @@ import torch.multiprocessing as mp  # noqa: E402
 import wild_meshes  # noqa: E402
 
 from cagenet_engine import Skeleton  # noqa: E402
-from cagenet_engine.network import default_architecture, skin_features  # noqa: E402
+from cagenet_engine.network import skin_features  # noqa: E402
 from cagenet_engine.operators import CageOperators  # noqa: E402
+from cagenet_engine.specification import default_architecture  # noqa: E402
 from training import common  # noqa: E402
 
 K = 16

@@ -5,13 +5,10 @@ import pytest
 from test_operators import perturbed_sphere
 
 from cagenet_engine.network import (
-    PAIR_FEATURE_NAMES,
-    VERTEX_FEATURE_NAMES,
     FixedSkinNet,
     SegNet,
     SkinNet,
     bone_frames,
-    default_architecture,
     fixed_skin_features,
     load_network,
     segmentation_features,
@@ -19,6 +16,7 @@ from cagenet_engine.network import (
 )
 from cagenet_engine.operators import CageOperators
 from cagenet_engine.skeleton import Skeleton
+from cagenet_engine.specification import PAIR_FEATURE_NAMES, VERTEX_FEATURE_NAMES, default_architecture
 
 torch = pytest.importorskip("torch")
 model = pytest.importorskip("training.model")

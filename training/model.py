@@ -49,7 +49,8 @@ from torch import nn
 from torch.nn import functional
 
 from cagenet_engine.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from cagenet_engine.network import (
+from cagenet_engine.operators import CageOperators
+from cagenet_engine.specification import (
     DISTANCE_PRIOR_FEATURE,
     DISTANCE_PRIOR_INITIAL_SCALE,
     MIN_DIFFUSION_TIME,
@@ -57,7 +58,6 @@ from cagenet_engine.network import (
     input_metadata,
     parameter_shapes,
 )
-from cagenet_engine.operators import CageOperators
 
 
 def to_tensor(array, device=None, dtype=torch.float32) -> torch.Tensor:

@@ -399,9 +399,11 @@ def _key_options(options: PreprocessOptions) -> dict:
 
 def _feature_spec() -> list:
     """What the stored input features are (a change in the engine's feature list invalidates samples)."""
-    from cagenet_engine import network
+    from cagenet_engine import specification
+    from cagenet_engine.operators import HKS_TIMES
 
-    return [list(network.VERTEX_FEATURE_NAMES), list(network.PAIR_FEATURE_NAMES), network.HKS_TIMES.tolist()]
+    names = specification.VERTEX_FEATURE_NAMES, specification.PAIR_FEATURE_NAMES
+    return [list(names[0]), list(names[1]), HKS_TIMES.tolist()]
 
 
 def _skeleton(character, bones, heads, tails):

@@ -99,7 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def seg_architecture(width: int) -> dict:
     """SegNet's architecture dict: the default one, or with trunk width (and MLP hidden sizes) `width`."""
-    from cagenet_engine.network import default_architecture
+    from cagenet_engine.specification import default_architecture
 
     if width < 0:
         raise ValueError(f"--width must be >= 1 (or 0 for the default), got {width}")

@@ -33,8 +33,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-SEGMENT_LABELS = ("head", "torso", "upper_arm", "lower_arm", "hand", "upper_leg", "lower_leg", "foot")
-HEAD, TORSO, UPPER_ARM, LOWER_ARM, HAND, UPPER_LEG, LOWER_LEG, FOOT = range(8)
+from cagenet_engine import SEGMENT_LABELS
+
+HEAD, TORSO, UPPER_ARM, LOWER_ARM, HAND, UPPER_LEG, LOWER_LEG, FOOT = (
+    SEGMENT_LABELS.index(name)
+    for name in ("head", "torso", "upper_arm", "lower_arm", "hand", "upper_leg", "lower_leg", "foot")
+)
 
 _SIDE_TOKENS = {"l": "L", "left": "L", "r": "R", "right": "R"}
 # (substrings of the joined lower-case name, whole tokens): short words only as tokens ("ear" is in
