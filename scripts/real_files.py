@@ -709,6 +709,12 @@ def main(argv=None):
     parser.add_argument("--timeout", type=int, default=DEFAULT_TIMEOUT_S, help="seconds per file")
     parser.add_argument("--out", default=str(DEFAULT_OUT), help="markdown table to write")
     parser.add_argument("--jsonl", default=str(DEFAULT_JSONL), help="one JSON record per file")
+    parser.add_argument(
+        "--commit",
+        default="",
+        help="commit of the code under test, for the table (default: HEAD of this checkout; pass it when "
+        "running from an exported snapshot such as `git archive HEAD`)",
+    )
     parser.add_argument("--no-segment", action="store_true", help="do not press Segment (quicker)")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     parser.add_argument("--record", help=argparse.SUPPRESS)
@@ -729,7 +735,7 @@ def main(argv=None):
         importable = importable[: args.limit]
     command = "python scripts/real_files.py " + " ".join(argv if argv is not None else sys.argv[1:])
     started = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M")
-    commit = _commit()
+    commit = args.commit or _commit()
     jsonl = Path(args.jsonl)
     jsonl.parent.mkdir(parents=True, exist_ok=True)
     records = []
