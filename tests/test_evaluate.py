@@ -12,6 +12,7 @@ from cagenet_engine import Skeleton
 from training import baselines, evaluate
 from training.data import augment
 from training.data.character import Character, save_character
+from training.evaluation import measure, store, tables
 
 RINGS, SEGMENTS = 11, 8
 
@@ -147,7 +148,7 @@ def test_unweighted_vertices_stay_at_rest_in_the_lbs_distance():
     predicted = target.copy()
     top = V[:, 2] == 1.0
     predicted[top] = 0.0
-    distances = evaluate.deformation_with_rest_for_unweighted(V, predicted, target, frames)
+    distances = measure.deformation_with_rest_for_unweighted(V, predicted, target, frames)
     pivot = np.array([0.0, 0.0, 0.5])
     turned = (frames[1, 1, :3, :3] @ (V[top] - pivot).T).T + pivot
     bent = target[top, 1:2] * turned + target[top, 0:1] * V[top]  # where the ground truth puts them
@@ -160,21 +161,21 @@ def test_score_of_the_ground_truth_is_perfect_and_of_nothing_is_the_worst():
     V, F = closed_tube()
     mesh = augment.WildMesh.from_arrays(V, F)
     target = tube_weights(V)
-    perfect = evaluate.score_skinning(
+    perfect = measure.score_skinning(
         baselines.BaselineResult(target, 0.1, False), mesh, target, bend_frames()
     )
     assert perfect["l1"] == pytest.approx(0.0) and perfect["f1"] == pytest.approx(1.0)
     assert perfect["lbs_max"] == pytest.approx(0.0, abs=1e-12) and perfect["unweighted_fraction"] == 0.0
     empty = baselines.BaselineResult(np.zeros_like(target), 0.1, True, ["failed"])
-    worst = evaluate.score_skinning(empty, mesh, target, bend_frames())
+    worst = measure.score_skinning(empty, mesh, target, bend_frames())
     assert worst["l1"] == pytest.approx(1.0) and worst["f1"] == 0.0 and worst["unweighted_fraction"] == 1.0
     assert worst["failed"] and worst["lbs_max"] > 0.3
 
 
-@pytest.mark.parametrize("variant", evaluate.VARIANTS)
+@pytest.mark.parametrize("variant", measure.VARIANTS)
 def test_variants_keep_the_correspondence(variant, tmp_path):
     character = tube_character()
-    mesh = evaluate.make_variant(character, variant, evaluate.variant_rng("tube", variant, 0))
+    mesh = measure.make_variant(character, variant, measure.variant_rng("tube", variant, 0))
     gap = np.linalg.norm(mesh.vertices - character.vertices[mesh.source_vertex], axis=1)
     assert gap.max() < (0.02 if variant == "soup_jitter" else 1e-12)
     if variant != "clean":
@@ -242,12 +243,15 @@ def test_the_command_line_measures_every_variant_and_writes_the_tables(tmp_path)
     ]
     evaluate.main(arguments)
     rows = [json.loads(line) for line in (out / "skinning.jsonl").read_text().splitlines()]
-    assert sorted(r["variant"] for r in rows) == sorted(evaluate.VARIANTS)
+    assert sorted(r["variant"] for r in rows) == sorted(measure.VARIANTS)
     assert all(r["method"] == "nearest_bone" and not r["failed"] for r in rows)
     tables = (out / "tables.md").read_text()
     assert "| Nearest bone | soup_jitter | 1 | 0 | 0 |" in tables
+    stored = store.stored_weights(out, "tube", "soup", ["nearest_bone", "bbw"])  # bbw was not run
+    assert list(stored) == ["nearest_bone"] and stored["nearest_bone"].shape == (3 * 176, 2)
+    assert store.stored_face_labels(out, "tube") is None  # --no-seg
     evaluate.main(arguments)  # a rerun measures nothing again
-    assert len((out / "skinning.jsonl").read_text().splitlines()) == len(evaluate.VARIANTS)
+    assert len((out / "skinning.jsonl").read_text().splitlines()) == len(measure.VARIANTS)
 
 
 def test_tables_count_failures_and_compare_wild_with_clean():
@@ -277,10 +281,10 @@ def test_tables_count_failures_and_compare_wild_with_clean():
         row("bone_heat", "clean", 0.5),
         row("bone_heat", "soup", 1.0, failed=True),
     ]
-    tables = evaluate.skinning_tables(rows, {"bbw": "not installed"})
-    assert "| Automatic Weights, as given | soup | 1 | 1 | 0 | 1.000 |" in tables
-    assert "| Cage Skin (ours) | 0.200 | 0.220 (+10.0%; worst +0.020) |" in tables
-    assert "BBW (libigl + TetGen): not run (not installed)." in tables
+    text = tables.skinning_tables(rows, {"bbw": "not installed"})
+    assert "| Automatic Weights, as given | soup | 1 | 1 | 0 | 1.000 |" in text
+    assert "| Cage Skin (ours) | 0.200 | 0.220 (+10.0%; worst +0.020) |" in text
+    assert "BBW (libigl + TetGen): not run (not installed)." in text
 
 
 def test_ours_runs_through_the_public_api_and_is_skipped_without_a_checkpoint(tmp_path):
@@ -291,14 +295,14 @@ def test_ours_runs_through_the_public_api_and_is_skipped_without_a_checkpoint(tm
     V, F = closed_tube()
     mesh = augment.WildMesh.from_arrays(V, F)
     options = {"skin_checkpoint": tmp_path / "missing", "skin_options": {}, "bbw_timeout": 1}
-    with pytest.raises(evaluate.MethodUnavailable, match="does not exist"):
-        evaluate.run_skin_method("ours", mesh, two_bones(), options)
+    with pytest.raises(measure.MethodUnavailable, match="does not exist"):
+        measure.run_skin_method("ours", mesh, two_bones(), options)
     torch.manual_seed(0)
     label = {"training": {"untrained": True, "note": "test only: plumbing, not skinning"}}
     model.export_checkpoint(model.SkinNet(k=8), tmp_path / "skin", label)
     options.update(skin_checkpoint=tmp_path / "skin", skin_options={"cage_faces": 500})
     with pytest.warns(UntrainedCheckpointWarning):
-        result = evaluate.run_skin_method("ours", mesh, two_bones(), options)
+        result = measure.run_skin_method("ours", mesh, two_bones(), options)
     assert not result.failed and result.weights.shape == (len(V), 2) and result.seconds > 0
     np.testing.assert_allclose(result.weights.sum(axis=1), 1.0, atol=1e-5)
 
@@ -320,37 +324,37 @@ def test_add_on_clean_up_and_the_no_cage_baseline_run_as_methods(tmp_path):
         "nocage_skin_checkpoint": tmp_path / "missing",
     }
     with pytest.warns(UserWarning):
-        raw = evaluate.run_skin_method("ours", mesh, bones, options).weights
-        cleaned = evaluate.run_skin_method("ours_addon", mesh, bones, options).weights
+        raw = measure.run_skin_method("ours", mesh, bones, options).weights
+        cleaned = measure.run_skin_method("ours_addon", mesh, bones, options).weights
     assert ((cleaned > 0).sum(axis=1) <= RIGGING_MAX_INFLUENCES).all()
     assert cleaned[cleaned > 0].min() >= RIGGING_PRUNE_THRESHOLD
     np.testing.assert_allclose(cleaned.sum(axis=1), 1.0, atol=1e-5)
     assert np.abs(cleaned - raw).max() > 0 or raw[raw > 0].min() >= RIGGING_PRUNE_THRESHOLD
 
-    with pytest.raises(evaluate.MethodUnavailable, match="--no-cage"):
-        evaluate.run_skin_method("nocage", mesh, bones, options)
+    with pytest.raises(measure.MethodUnavailable, match="--no-cage"):
+        measure.run_skin_method("nocage", mesh, bones, options)
     nocage_label = {"training": {"untrained": True, "hyper_parameters": {"no_cage": True}}}
     model.export_checkpoint(model.SkinNet(k=8), tmp_path / "nocage_skin", nocage_label)
     options["nocage_skin_checkpoint"] = tmp_path / "nocage_skin"
-    result = evaluate.run_skin_method("nocage", mesh, bones, options)
+    result = measure.run_skin_method("nocage", mesh, bones, options)
     assert not result.failed and result.weights.shape == (len(V), 2)
     assert result.info["zero_eigenvalues"] == 1  # one closed tube: one component
     with pytest.raises(ValueError, match="trained with a cage"):
         options["nocage_skin_checkpoint"] = tmp_path / "skin"
-        evaluate.run_skin_method("nocage", mesh, bones, options)
+        measure.run_skin_method("nocage", mesh, bones, options)
 
 
 def test_segmentation_tables_keep_the_methods_apart_and_the_target_reads_ours_only():
     rows = [
         {"character": "a/x.glb", "variant": v, "method": m, "accuracy": acc, "failed": False}
-        for v in evaluate.SEG_VARIANTS
+        for v in measure.SEG_VARIANTS
         for m, acc in (("ours", 0.8), ("nocage", 0.3))
     ]
-    table = evaluate.segmentation_table(rows)
+    table = tables.segmentation_table(rows)
     assert "| Cage Skin (ours) | soup | 1 | 0 | 80.0 |" in table
     assert "| DiffusionNet without cage | soup | 1 | 0 | 30.0 |" in table
     assert "| x | 80.0 | 80.0 | 80.0 | 30.0 | 30.0 | 30.0 |" in table
-    targets = evaluate.targets_section([], rows)
+    targets = tables.targets_section([], rows)
     assert "clean 80.0%; soup 80.0%; soup_flipped 80.0%" in targets
 
 
@@ -380,5 +384,5 @@ def test_segmentation_goes_on_with_the_other_method_when_one_has_no_checkpoint(t
     )
     rows = [json.loads(line) for line in (out / "segmentation.jsonl").read_text().splitlines()]
     # ours has no checkpoint and is dropped; the no-cage net is still measured on every variant
-    expected = [("nocage", variant) for variant in sorted(evaluate.SEG_VARIANTS)]
+    expected = [("nocage", variant) for variant in sorted(measure.SEG_VARIANTS)]
     assert sorted((r["method"], r["variant"]) for r in rows) == expected

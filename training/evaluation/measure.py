@@ -1,0 +1,306 @@
+"""What the evaluation measures: the characters, their wild variants, the methods, and one score per
+(character, variant, method) row.
+
+Variants (`VARIANTS`) of each character's imported rest mesh, made with `training.data.augment` and
+seeded per character and variant: "clean" (as imported), "soup" (every face its own vertices),
+"soup_flipped" (soup with a random half of the faces reversed), "soup_jitter" (soup with Gaussian vertex
+noise, sigma `JITTER_SIGMA`). Ground truth follows every variant vertex to its source vertex.
+Skinning methods are `SKIN_METHODS` (see `run_skin_method`), segmentation methods `SEG_METHODS`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import traceback
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+from cagenet_engine import metrics
+from training import baselines
+from training.data import augment
+from training.data.build import load_index
+from training.data.character import load_character
+from training.data.split import load_split
+from training.evaluation import HAVE_BPY, store
+
+VARIANTS = ("clean", "soup", "soup_flipped", "soup_jitter")
+SKIN_METHODS = ("ours", "ours_addon", "bone_heat", "bone_heat_merged", "nearest_bone", "nocage", "bbw")
+SEG_METHODS = ("ours", "nocage")
+SEG_VARIANTS = ("clean", "soup", "soup_flipped")  # the paper's souped test set flips half the faces
+JITTER_SIGMA = 0.002  # unit-box units
+METHOD_LABELS = {
+    "ours": "Cage Skin (ours)",
+    "ours_addon": "Cage Skin, add-on clean-up (4 bones, < 0.01 dropped)",
+    "bone_heat": "Automatic Weights, as given",
+    "bone_heat_merged": "Automatic Weights after Merge by Distance",
+    "nearest_bone": "Nearest bone",
+    "nocage": "DiffusionNet without cage",
+    "bbw": "BBW (libigl + TetGen)",
+}
+
+
+class MethodUnavailable(RuntimeError):
+    """A method cannot run in this environment at all (no bpy, no checkpoint): skipped, not a failure."""
+
+
+def variant_rng(relative_path, variant, seed):
+    """A generator seeded by the run seed, the character's path and the variant: every variant is the same
+    whichever others are measured in the same run."""
+    return np.random.default_rng([seed, zlib.crc32(f"{relative_path}:{variant}".encode())])
+
+
+def make_variant(character, variant, rng):
+    """`training.data.augment.WildMesh` of one variant of the character's imported rest mesh."""
+    mesh = augment.WildMesh.from_character(character)
+    if variant == "clean":
+        return mesh
+    mesh = augment.triangle_soup(mesh)
+    if variant == "soup":
+        return mesh
+    if variant == "soup_flipped":
+        return augment.flip_faces(mesh, rng, fraction=0.5)
+    if variant == "soup_jitter":
+        return augment.jitter_vertices(mesh, rng, sigma=JITTER_SIGMA)
+    raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
+
+
+SUBSETS = ("test", "validation", "train", "all")
+
+
+def split_characters(cache_dir, split_path, subset="test", only=None):
+    """[(relative path, cache file path)] of one subset of the split that loaded, optionally filtered.
+
+    `subset` "all" takes train + validation + test: only meaningful for the baselines, which learn nothing.
+    """
+    split = load_split(split_path)
+    if subset not in SUBSETS:
+        raise ValueError(f"subset must be one of {SUBSETS}, got {subset!r}")
+    names = split["train"] + split["validation"] + split["test"] if subset == "all" else split[subset]
+    index = load_index(cache_dir)
+    if not index:
+        raise ValueError(f"{cache_dir} has no index.json; build the cache with python -m training.data.build")
+    chosen = []
+    for relative_path in names:
+        entry = index.get(relative_path, {})
+        if entry.get("status") != "ok":
+            print(f"skipping {relative_path}: not in the cache ({entry.get('reason', 'missing')})")
+            continue
+        if only and not any(word in relative_path for word in only):
+            continue
+        chosen.append((relative_path, Path(cache_dir) / entry["cache_file"]))
+    return chosen, split
+
+
+def has_checkpoint(name) -> bool:
+    """Whether the checkpoint 'NAME' (NAME.npz + NAME.json) has its weights file."""
+    from cagenet_engine.checkpoint import checkpoint_paths
+
+    return checkpoint_paths(name)[0].is_file()
+
+
+def run_skin_method(method, mesh, skeleton, options):
+    """One skinning method on one mesh -> `training.baselines.BaselineResult` ((n,B) weights)."""
+    if method in ("bone_heat", "bone_heat_merged"):
+        if not HAVE_BPY:
+            raise MethodUnavailable("bpy is not installed")
+        merge = baselines.BLENDER_MERGE_DISTANCE if method == "bone_heat_merged" else None
+        return baselines.automatic_weights(mesh.vertices, mesh.faces, skeleton, merge_distance=merge)
+    if method == "nearest_bone":
+        return baselines.nearest_bone_weights(mesh.vertices, skeleton)
+    if method == "bbw":
+        return baselines.bbw_weights(mesh.vertices, mesh.faces, skeleton, timeout=options["bbw_timeout"])
+    if method == "nocage":
+        checkpoint = Path(str(options["nocage_skin_checkpoint"]))
+        if not has_checkpoint(checkpoint):
+            raise MethodUnavailable(f"no no-cage checkpoint at {checkpoint}.npz (train_skin.py --no-cage)")
+        return baselines.diffusionnet_nocage_weights(mesh.vertices, mesh.faces, skeleton, checkpoint)
+    if method in ("ours", "ours_addon"):
+        from cagenet_engine import CheckpointError, skin_weights
+        from cagenet_engine.pipeline import RIGGING_MAX_INFLUENCES, RIGGING_PRUNE_THRESHOLD
+
+        kwargs = {
+            "part_ids": mesh.part_ids,
+            "checkpoint": options["skin_checkpoint"],
+            **options["skin_options"],
+        }
+        if method == "ours_addon":
+            kwargs.update(max_influences=RIGGING_MAX_INFLUENCES, prune_threshold=RIGGING_PRUNE_THRESHOLD)
+        start = time.perf_counter()
+        try:
+            weights = skin_weights(mesh.vertices, mesh.faces, skeleton, **kwargs)
+        except CheckpointError as error:
+            raise MethodUnavailable(str(error)) from error
+        except (ValueError, RuntimeError, MemoryError) as error:
+            empty = np.zeros((len(mesh.vertices), skeleton.n_bones))
+            return baselines.BaselineResult(empty, time.perf_counter() - start, True, [repr(error)])
+        return baselines.BaselineResult(weights.astype(np.float64), time.perf_counter() - start, False)
+    raise ValueError(f"method must be one of {SKIN_METHODS}, got {method!r}")
+
+
+def deformation_with_rest_for_unweighted(vertices, predicted, target, frames):
+    """`metrics.deformation_distances`, where vertices with no predicted weight stay at rest.
+
+    That is what Blender's Armature modifier does with an unweighted vertex; plain LBS would send it to the
+    origin. An extra "rest" column (identity matrix in every frame) carries 1 - row sum of the prediction.
+    """
+    missing = np.clip(1.0 - predicted.sum(axis=1, keepdims=True), 0.0, None)
+    predicted = np.hstack([predicted, missing])
+    target = np.hstack([target, np.zeros((len(target), 1))])
+    identity = np.broadcast_to(np.eye(4), (len(frames), 1, 4, 4))
+    return metrics.deformation_distances(vertices, predicted, target, np.concatenate([frames, identity], 1))
+
+
+def score_skinning(result, mesh, target, frames):
+    """Metrics of one method's weights on one variant mesh (dict of floats; NaN where undefined)."""
+    weights = result.weights
+    totals = weights.sum(axis=1)
+    row = {
+        "failed": bool(result.failed),
+        "seconds": float(result.seconds),
+        "unweighted_fraction": float((totals <= 1e-12).mean()),
+        **{
+            k: v
+            for k, v in metrics.skinning_metrics(weights, target).items()
+            if k in ("l1", "precision", "recall", "f1")
+        },
+    }
+    if len(frames):
+        distances = deformation_with_rest_for_unweighted(mesh.vertices, weights, target, frames)
+        row.update(lbs_mean=distances["mean_distance"], lbs_max=distances["max_distance"])
+    else:
+        row.update(lbs_mean=math.nan, lbs_max=math.nan)
+    row["messages"] = [str(m)[:300] for m in result.messages[:3]]
+    row.update({k: v for k, v in result.info.items() if isinstance(v, int | float | bool | str)})
+    return row
+
+
+def evaluate_skinning(characters, split, args):
+    """Measure every (character, variant, method) not yet in skinning.jsonl; returns all rows."""
+    path = args.out / "skinning.jsonl"
+    done = {(r["character"], r["variant"], r["method"]) for r in store.read_rows(path)}
+    unavailable = {}
+    hard_surface = set(split.get("hard_surface", []))
+    options = {
+        "skin_checkpoint": args.skin_checkpoint,
+        "skin_options": args.skin_options,
+        "bbw_timeout": args.bbw_timeout,
+        "nocage_skin_checkpoint": args.nocage_skin_checkpoint,
+    }
+    for relative_path, cache_file in characters:
+        character = load_character(cache_file)
+        skeleton, deform = character.skeleton(deform_only=True)
+        weights = character.weights[:, deform].astype(np.float64)
+        frames = character.pose_matrices[:, deform]
+        for variant in args.variants:
+            mesh = make_variant(character, variant, variant_rng(relative_path, variant, args.seed))
+            target = weights[mesh.source_vertex]
+            for method in args.methods:
+                key = (relative_path, variant, method)
+                if key in done or method in unavailable:
+                    continue
+                try:
+                    result = run_skin_method(method, mesh, skeleton, options)
+                except MethodUnavailable as error:
+                    unavailable[method] = str(error)
+                    print(f"{method}: not run ({error})")
+                    continue
+                except Exception as error:  # one method crashing on one mesh is a result
+                    traceback.print_exc()
+                    empty = np.zeros((len(mesh.vertices), skeleton.n_bones))
+                    result = baselines.BaselineResult(empty, math.nan, True, [repr(error)])
+                row = {
+                    "character": relative_path,
+                    "variant": variant,
+                    "method": method,
+                    "n_vertices": int(len(mesh.vertices)),
+                    "n_faces": int(len(mesh.faces)),
+                    "n_bones": int(skeleton.n_bones),
+                    "n_frames": int(len(frames)),
+                    "hard_surface": relative_path in hard_surface,
+                    **score_skinning(result, mesh, target, frames),
+                }
+                store.append_row(path, row)
+                store.save_weights(args.out, relative_path, variant, method, result.weights)
+                print(
+                    f"{relative_path} {variant:13s} {method:17s} failed={row['failed']!s:5s} "
+                    f"L1={row['l1']:.3f} F1={row['f1']:.3f} unweighted={row['unweighted_fraction']:.3f} "
+                    f"lbs={row['lbs_mean']:.4f}/{row['lbs_max']:.3f} {row['seconds']:.2f}s",
+                    flush=True,
+                )
+    return store.read_rows(path), unavailable
+
+
+def evaluate_segmentation(characters, split, args):
+    """Face accuracy of `cagenet_engine.segment` and of the no-cage baseline on humanoid test characters,
+    clean and souped."""
+    from cagenet_engine import CheckpointError, segment
+    from cagenet_engine.pipeline import face_labels as predicted_face_labels
+    from training.data.seglabels import character_labels
+    from training.data.seglabels import face_labels as target_face_labels
+
+    path = args.out / "segmentation.jsonl"
+    done = {(r["character"], r["variant"], r["method"]) for r in store.read_rows(path)}
+    humanoids = set(split.get("humanoid", []))
+    methods = list(args.seg_methods)
+    nocage_checkpoint = Path(str(args.nocage_seg_checkpoint))
+    if "nocage" in methods and not has_checkpoint(nocage_checkpoint):
+        print(f"segmentation (nocage): not run (no {nocage_checkpoint}.npz; train_seg.py --no-cage)")
+        methods.remove("nocage")
+    for relative_path, cache_file in characters:
+        if relative_path not in humanoids:
+            continue
+        character = load_character(cache_file)
+        labels = character_labels(character)
+        if not labels.humanoid:
+            print(f"{relative_path}: split lists it as humanoid but the labeller says {labels.reason!r}")
+            continue
+        target = target_face_labels(labels.vertex_labels, character.faces)
+        for variant in SEG_VARIANTS:
+            mesh = make_variant(character, variant, variant_rng(relative_path, variant, args.seed))
+            for method in list(methods):  # a copy: a method without a checkpoint leaves `methods`
+                if (relative_path, variant, method) in done:
+                    continue
+                start = time.perf_counter()
+                row = {
+                    "character": relative_path,
+                    "variant": variant,
+                    "method": method,
+                    "n_faces": int(len(mesh.faces)),
+                }
+                try:
+                    if method == "ours":
+                        _, info = segment(
+                            mesh.vertices,
+                            mesh.faces,
+                            part_ids=mesh.part_ids,
+                            checkpoint=args.seg_checkpoint,
+                            return_info=True,
+                            **args.seg_options,
+                        )
+                        faces = predicted_face_labels(mesh.faces, info["vertex_logits"])
+                    else:
+                        faces = baselines.diffusionnet_nocage_face_labels(
+                            mesh.vertices, mesh.faces, nocage_checkpoint
+                        )
+                    row.update(
+                        failed=False, accuracy=metrics.segmentation_accuracy(faces, target[mesh.source_face])
+                    )
+                    if variant == "clean" and method == "ours":
+                        store.save_face_labels(args.out, relative_path, faces, target)
+                except CheckpointError as error:
+                    print(f"segmentation ({method}): not run ({error})")
+                    methods.remove(method)
+                    continue
+                except (ValueError, RuntimeError, MemoryError, ArithmeticError) as error:
+                    row.update(failed=True, accuracy=0.0, messages=[repr(error)[:300]])
+                row["seconds"] = time.perf_counter() - start
+                store.append_row(path, row)
+                print(
+                    f"{relative_path} {variant} segmentation {method} accuracy {row['accuracy']:.3f} "
+                    f"({row['seconds']:.1f}s)",
+                    flush=True,
+                )
+    return store.read_rows(path)
