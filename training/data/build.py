@@ -22,6 +22,37 @@ from training.data.character import LOADER_VERSION, source_hash
 
 SUFFIXES = (".fbx", ".glb", ".gltf")
 INDEX_NAME = "index.json"
+DATA_ENV = "CAGENET_DATA"
+
+
+def default_data_dir():
+    """The shared character folder: $CAGENET_DATA, else ../shared/data/characters beside the repo."""
+    if os.environ.get(DATA_ENV):
+        return Path(os.environ[DATA_ENV])
+    return Path(__file__).resolve().parents[2].parent / "shared" / "data" / "characters"
+
+
+class Progress:
+    """A one-line text progress bar on stderr: `[#####.....] 12/40 anny anny/mixamo/0011 (ETA 3 min)`."""
+
+    def __init__(self, label, total, stream=None, width=30):
+        self.label, self.total, self.width = label, max(int(total), 1), width
+        self.stream = stream or sys.stderr
+        self.done = 0
+        self.started = time.perf_counter()
+
+    def step(self, message=""):
+        self.done += 1
+        elapsed = time.perf_counter() - self.started
+        filled = int(self.width * min(self.done, self.total) / self.total)
+        eta = elapsed / self.done * (self.total - self.done)
+        bar = "#" * filled + "." * (self.width - filled)
+        self.stream.write(
+            f"\r[{bar}] {self.done}/{self.total} {self.label} {message[:60]:<60} (ETA {eta / 60:.0f} min)"
+        )
+        if self.done >= self.total:
+            self.stream.write("\n")
+        self.stream.flush()
 
 
 def find_character_files(data_dir):
@@ -82,12 +113,20 @@ def _load_one(data_dir, relative_path, output, max_actions, frames_per_action):
     print(json.dumps({"status": "ok", **summary(character)}))
 
 
-def build_cache(data_dir, cache_dir, *, max_actions=16, frames_per_action=8, timeout=600, log=print):
-    """Load every character under `data_dir` into `cache_dir` (see module docstring). Returns the index."""
+def build_cache(data_dir, cache_dir, *, max_actions=16, frames_per_action=8, timeout=600, limit=None,
+                log=print, progress=True):
+    """Load every character under `data_dir` into `cache_dir` (see module docstring). Returns the index.
+
+    `limit` loads at most that many files (a smoke run); `progress` draws a bar on stderr.
+    """
     cache_dir = Path(cache_dir)
     cache_dir.mkdir(parents=True, exist_ok=True)
     index = load_index(cache_dir)
-    for number, relative_path in enumerate(find_character_files(data_dir), 1):
+    files = find_character_files(data_dir)[:limit]
+    bar = Progress("shared", len(files)) if progress else None
+    for number, relative_path in enumerate(files, 1):
+        if bar is not None:
+            bar.step(relative_path)
         sha256 = source_hash(Path(data_dir) / relative_path)
         name = cache_file_name(relative_path, sha256, LOADER_VERSION)
         previous = index.get(relative_path, {})

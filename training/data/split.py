@@ -54,61 +54,165 @@ def family_of(relative_path, deform_bone_names):
     return folder + ":" + ",".join(sorted(deform_bone_names))
 
 
-def make_split(cache_dir, seed=SEED):
-    """The split as a dict (see module docstring), from the cache index and the cached characters."""
-    index = load_index(cache_dir)
-    if not index:
-        raise ValueError(f"{cache_dir} has no index.json; run python -m training.data.build first")
-    excluded = {path: entry.get("reason", "") for path, entry in index.items() if entry["status"] != "ok"}
-    humanoid, hard_surface, toys = [], [], set()
-    families = {}
-    for path, entry in sorted(index.items()):
-        if entry["status"] != "ok":
-            continue
-        character = load_character(f"{cache_dir}/{entry['cache_file']}")
-        if character_labels(character).humanoid:
-            humanoid.append(path)
-        rigid_fraction = float(np.mean(character.part_rigid_bone[character.part_ids] >= 0))
-        if path in HARD_SURFACE or rigid_fraction >= 0.5:
-            hard_surface.append(path)
-        if character.carries_weight.sum() < MIN_HELD_OUT_BONES:
-            toys.add(path)
-        deform_names = [character.bone_names[b] for b in character.deform_bones()]
-        families.setdefault(family_of(path, deform_names), []).append(path)
+def source_of(character_id):
+    """The source a split id belongs to: its first path component (`anny`, `0ad`, `kaykit`, ...)."""
+    return PurePosixPath(character_id).parts[0]
 
-    rng = np.random.default_rng(seed)
-    subsets = {"train": [], "validation": [], "test": []}
-    humanoid_set = set(humanoid)
+
+def _entry_facts(cache_dir, character_id, entry):
+    """(family, humanoid, hard_surface, toy) of one ok index entry; loads the character only when needed."""
+    facts = {k: entry.get(k) for k in ("family", "humanoid", "hard_surface")}
+    n_deform = entry.get("n_deform")
+    if any(value is None for value in facts.values()) or n_deform is None:
+        character = load_character(f"{cache_dir}/{entry['cache_file']}")
+        if facts["family"] is None:
+            deform_names = [character.bone_names[b] for b in character.deform_bones()]
+            facts["family"] = family_of(character_id, deform_names)
+        if facts["humanoid"] is None:
+            facts["humanoid"] = character_labels(character).humanoid
+        if facts["hard_surface"] is None:
+            rigid_fraction = float(np.mean(character.part_rigid_bone[character.part_ids] >= 0))
+            facts["hard_surface"] = character_id in HARD_SURFACE or rigid_fraction >= 0.5
+        n_deform = int(character.carries_weight.sum())
+    is_toy = n_deform < MIN_HELD_OUT_BONES
+    return facts["family"], bool(facts["humanoid"]), bool(facts["hard_surface"]), is_toy
+
+
+def _draw_held_out(families, humanoid_set, toys, rng, held_out_subsets):
+    """{family: subset}: families drawn in a seeded order, per stratum (humanoid or not), into the held-out
+    subsets until each holds HELD_OUT_FRACTION of the stratum; large families and toy rigs stay in train."""
+    assignment = {}
     for stratum_is_humanoid in (True, False):
         stratum = sorted(
             f for f, members in families.items()
             if (sum(m in humanoid_set for m in members) * 2 > len(members)) == stratum_is_humanoid
         )
-        size = sum(len(families[f]) for f in stratum)
-        target = HELD_OUT_FRACTION * size
-        held = {"test": 0, "validation": 0}
+        target = HELD_OUT_FRACTION * sum(len(families[f]) for f in stratum)
+        held = dict.fromkeys(held_out_subsets, 0)
         for family in [stratum[i] for i in rng.permutation(len(stratum))]:
             members = families[family]
-            subset = "train"
+            assignment[family] = "train"
             if len(members) <= target / 2 and not toys.intersection(members):
-                for name in ("test", "validation"):
+                for name in held_out_subsets:
                     if held[name] + len(members) <= target + 1:
-                        subset = name
+                        assignment[family] = name
                         held[name] += len(members)
                         break
-            subsets[subset].extend(members)
+    return assignment
+
+
+def make_split(cache_dir, seed=SEED, previous=None):
+    """The split as a dict (see module docstring), from the cache index.
+
+    `previous`, a split dict (the committed training/split.json), freezes what it already assigns: its
+    characters keep their subsets, a new character joins the subset of its family, the test subset takes
+    no new family (published results stay comparable), and new families of artist-painted characters are
+    drawn into validation by the stratified rule while generated ones go to training. Without `previous`
+    every family is drawn into test and validation.
+    """
+    index = load_index(cache_dir)
+    if not index:
+        raise ValueError(f"{cache_dir} has no index.json; run python -m training.data.build_all first")
+    excluded = {cid: entry.get("reason", "") for cid, entry in index.items() if entry["status"] != "ok"}
+    humanoid, hard_surface, toys, generated = [], [], set(), set()
+    families = {}
+    family_of_id = {}
+    for cid, entry in sorted(index.items()):
+        if entry["status"] != "ok":
+            continue
+        family, is_humanoid, is_hard, is_toy = _entry_facts(cache_dir, cid, entry)
+        if is_humanoid:
+            humanoid.append(cid)
+        if is_hard:
+            hard_surface.append(cid)
+        if is_toy:
+            toys.add(cid)
+        if entry.get("generated"):
+            generated.add(cid)
+        families.setdefault(family, []).append(cid)
+        family_of_id[cid] = family
+
+    frozen = {}
+    if previous is not None:
+        for name in SUBSETS:
+            for cid in previous.get(name, []):
+                if cid in family_of_id:
+                    frozen.setdefault(family_of_id[cid], name)
+    rng = np.random.default_rng(seed)
+    humanoid_set = set(humanoid)
+    open_families = {f: m for f, m in families.items() if f not in frozen and not generated.intersection(m)}
+    held_out_subsets = ("validation",) if previous is not None else ("test", "validation")
+    assignment = dict(frozen)
+    assignment.update(_draw_held_out(open_families, humanoid_set, toys, rng, held_out_subsets))
+    subsets = {name: [] for name in SUBSETS}
+    for family, members in families.items():
+        subsets[assignment.get(family, "train")].extend(members)
     return {
         "seed": seed,
-        "paths": "relative to the data folder given to training (--data)",
+        "paths": "ids: the shared folder's relative paths (relative to --data), or '<source>/<name>' for the "
+                 "sources of training.data.sources; index.json of the cache maps each to its file",
         "reasoning": " ".join(__doc__.split("Reasoning (also stored in the file): ")[1].split()),
+        "sources": source_table(index),
         "train": sorted(subsets["train"]),
         "validation": sorted(subsets["validation"]),
         "test": sorted(subsets["test"]),
         "families": sorted(sorted(members) for members in families.values()),
         "humanoid": humanoid,
         "hard_surface": hard_surface,
+        "generated": sorted(generated),
         "excluded": excluded,
     }
+
+
+def source_table(index):
+    """{source: {"licence", "generated", "count"}} over the ok entries of a cache index.
+
+    Licences come from the entries ("licence", several joined by ', ' when a source mixes them), or, for
+    the shared folder's files, from its MANIFEST.md.
+    """
+    manifest = manifest_licences()
+    table = {}
+    for cid, entry in sorted(index.items()):
+        if entry["status"] != "ok":
+            continue
+        row = table.setdefault(source_of(cid), {"licences": set(), "generated": False, "count": 0})
+        licence = entry.get("licence") or manifest.get(cid, "see MANIFEST.md")
+        row["licences"].add(licence)
+        row["generated"] = row["generated"] or bool(entry.get("generated"))
+        row["count"] += 1
+    return {
+        name: {"licence": ", ".join(sorted(row["licences"])), "generated": row["generated"],
+               "count": row["count"]}
+        for name, row in table.items()
+    }
+
+
+def manifest_licences(data_dir=None):
+    """{relative path: SPDX-like licence} from the shared folder's MANIFEST.md table ({} when absent)."""
+    from training.data.build import default_data_dir
+
+    path = Path(data_dir or default_data_dir()) / "MANIFEST.md"
+    if not path.is_file():
+        return {}
+    licences = {}
+    for line in path.read_text(encoding="utf-8").splitlines():
+        cells = [cell.strip() for cell in line.split("|")]
+        if len(cells) > 4 and cells[1].startswith("`") and cells[1].endswith("`"):
+            licences[cells[1].strip("`")] = cells[3].split(" ")[0]
+    return licences
+
+
+def write_split(cache_dir, out, seed=SEED, previous=SPLIT_PATH):
+    """Make the split (freezing `previous` when that file exists) and write it to `out`; returns it."""
+    previous_split = load_split(previous) if previous and Path(previous).is_file() else None
+    split = make_split(cache_dir, seed, previous=previous_split)
+    with open(out, "w") as handle:
+        json.dump(split, handle, indent=1)
+        handle.write("\n")
+    counts = {name: len(split[name]) for name in SUBSETS}
+    print(f"wrote {out}: {counts}, {len(split['excluded'])} excluded, sources "
+          + ", ".join(f"{k} {v['count']}" for k, v in split["sources"].items()))
+    return split
 
 
 def load_split(path):
@@ -152,13 +256,11 @@ def main(argv=None):
     parser.add_argument("--cache", required=True, help="character cache folder (index.json, .npz)")
     parser.add_argument("--out", required=True, help="where to write split.json")
     parser.add_argument("--seed", type=int, default=SEED)
+    parser.add_argument("--previous", default=str(SPLIT_PATH),
+                        help="split whose assignments are kept (default: the committed training/split.json); "
+                             "'' draws every family afresh")
     args = parser.parse_args(argv)
-    split = make_split(args.cache, args.seed)
-    with open(args.out, "w") as handle:
-        json.dump(split, handle, indent=1)
-        handle.write("\n")
-    counts = {name: len(split[name]) for name in ("train", "validation", "test")}
-    print(f"wrote {args.out}: {counts}, {len(split['excluded'])} excluded")
+    write_split(args.cache, args.out, args.seed, previous=args.previous or None)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,61 @@
+"""The split over many sources: frozen assignments, families kept whole, generated rigs in training."""
+
+import json
+
+import pytest
+
+from training.data.build_all import merge_entries
+from training.data.split import make_split, source_of, source_table
+
+
+def _entry(family, *, humanoid=False, generated=False, licence="CC0-1.0", n_deform=20):
+    return {"status": "ok", "cache_file": "unused.npz", "family": family, "humanoid": humanoid,
+            "hard_surface": False, "generated": generated, "licence": licence, "n_deform": n_deform}
+
+
+@pytest.fixture
+def cache(tmp_path):
+    entries = [
+        {"id": "pack/a.glb", **_entry("pack:a")},
+        {"id": "pack/b.glb", **_entry("pack:b")},
+        {"id": "pack/b2.glb", **_entry("pack:b")},  # new member of a frozen test family
+        {"id": "pack/toy.glb", **_entry("pack:toy", n_deform=2)},
+        {"id": "pack/broken.glb", "status": "failed", "reason": "no armature"},
+    ]
+    entries += [{"id": f"anny/mixamo/{i:04d}", **_entry("anny/mixamo", humanoid=True, generated=True,
+                                                           licence="CC0-1.0")} for i in range(30)]
+    entries += [{"id": f"0ad/units/u{i}", **_entry(f"0ad/body{i // 2}", humanoid=i < 40,
+                                                   licence="CC-BY-SA-3.0")} for i in range(80)]
+    merge_entries(tmp_path, entries)
+    return tmp_path
+
+
+def test_frozen_subsets_are_kept_and_new_members_join_their_family(cache):
+    previous = {"train": ["pack/a.glb"], "validation": [], "test": ["pack/b.glb"]}
+    split = make_split(cache, seed=1, previous=previous)
+    assert "pack/a.glb" in split["train"]
+    assert {"pack/b.glb", "pack/b2.glb"} <= set(split["test"])
+    assert "pack/broken.glb" in split["excluded"]
+    # the test subset takes no new family; generated bodies and toy rigs only train
+    assert set(split["test"]) == {"pack/b.glb", "pack/b2.glb"}
+    assert all(cid in split["train"] for cid in split["generated"])
+    assert "pack/toy.glb" in split["train"]
+    # some new artist-painted families are held out for validation, whole
+    assert any(cid.startswith("0ad/") for cid in split["validation"])
+    for family in split["families"]:
+        assert len({name for name in ("train", "validation", "test") if set(family) & set(split[name])}) == 1
+
+
+def test_without_a_previous_split_families_are_drawn_into_test_too(cache):
+    split = make_split(cache, seed=1)
+    assert any(cid.startswith("0ad/") for cid in split["test"])
+    assert not set(split["generated"]) & (set(split["test"]) | set(split["validation"]))
+
+
+def test_source_table_counts_and_licences(cache):
+    index = json.loads((cache / "index.json").read_text())
+    table = source_table(index)
+    assert table["anny"] == {"licence": "CC0-1.0", "generated": True, "count": 30}
+    assert table["0ad"] == {"licence": "CC-BY-SA-3.0", "generated": False, "count": 80}
+    assert table["pack"]["count"] == 4  # the failed file is not counted
+    assert source_of("0ad/units/u1") == "0ad" and source_of("kaykit/x/Knight.glb") == "kaykit"
