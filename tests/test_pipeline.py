@@ -207,7 +207,7 @@ def test_bones_far_outside_the_mesh_are_refused_by_name(mesh, checkpoints):
     V, F = mesh
     # The mesh is 1.8 tall: 2.5 units to the side is far outside its box grown by 10%.
     stray = make_skeleton(**{"arm.L": ((2.5, 0, 1.4), (3.0, 0, 1.4), 1)})
-    with pytest.raises(ValueError, match=r"1 of 7 bones lie entirely outside.*'arm.L'"):
+    with pytest.raises(ValueError, match=r"1 of 7 bones lie entirely outside.*'arm.L'.*cannot take weight"):
         skin_weights(V, F, stray, checkpoint=checkpoints["skin"], **FAST)
     # A skeleton in centimetres on a mesh in metres: every bone is far away.
     heads = np.array([BONES[name][0] for name in BONES]) * 100
@@ -215,6 +215,47 @@ def test_bones_far_outside_the_mesh_are_refused_by_name(mesh, checkpoints):
     centimetres = Skeleton(list(BONES), heads, tails, [BONES[name][2] for name in BONES])
     with pytest.raises(ValueError, match="7 of 7 bones"):
         skin_weights(V, F, centimetres, checkpoint=checkpoints["skin"], **FAST)
+
+
+def test_pole_targets_and_a_root_below_the_feet_are_found_not_refused(mesh):
+    V, _ = mesh
+    base = make_skeleton()
+    # The mesh is 0.4 deep and 1.75 tall: 0.6 in front of the knees and 0.4 below the feet are outside
+    # its box grown by 10% of its height. The hips hang from the root, a root itself.
+    names = [*base.names, "root", "pole.L", "pole.R"]
+    heads = [*base.heads, (0, 0, -0.4), (0.1, -0.6, 0.5), (-0.1, -0.6, 0.5)]
+    tails = [*base.tails, (0, 0.2, -0.4), (0.1, -0.7, 0.5), (-0.1, -0.7, 0.5)]
+    parents = [7, *base.parents[1:], -1, 0, 0]
+    outside = pipeline.bones_outside_mesh(V, Skeleton(names, heads, tails, parents))
+    assert [names[b] for b in np.flatnonzero(outside)] == ["root", "pole.L", "pole.R"]
+    np.testing.assert_array_equal(pipeline.bones_outside_mesh(V, base), np.zeros(7, dtype=bool))
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda h, t: (h + (2.5, 0, 0), t + (2.5, 0, 0)), r"7 of 7 bones lie entirely outside"),  # beside
+        (lambda h, t: (h * 100, t * 100), r"7 of 7 bones"),  # centimetres on metres
+        (lambda h, t: (h + (0, 0, 1.2), t + (0, 0, 1.2)), r"5 of 7 bones"),  # lifted: most bones above it
+    ],
+)
+def test_an_armature_in_another_frame_is_refused(mesh, change, message):
+    V, _ = mesh
+    base = make_skeleton()
+    heads, tails = change(base.heads, base.tails)
+    moved = Skeleton(base.names, heads, tails, base.parents)
+    with pytest.raises(ValueError, match=message + r".*not in the same frame.*apply the object transforms"):
+        pipeline.bones_outside_mesh(V, moved)
+
+
+def test_a_chain_the_mesh_hangs_on_outside_the_mesh_is_refused(mesh):
+    V, _ = mesh
+    # Only the spine is outside, but the head and both arms hang from it: the rig does not fit the mesh.
+    skeleton = make_skeleton(spine=((0, 1.5, 1.15), (0, 1.5, 1.45), 0))
+    with pytest.raises(ValueError, match=r"1 of 7 bones .*bones inside the mesh hang from 'spine'"):
+        pipeline.bones_outside_mesh(V, skeleton)
+    with pytest.raises(ValueError, match="must be a cagenet_engine.Skeleton"):
+        pipeline.bones_outside_mesh(V, {"names": ["a"]})
 
 
 @pytest.mark.parametrize(
