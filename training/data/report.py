@@ -17,7 +17,11 @@ from scipy.sparse.csgraph import connected_components
 from training.data.build import load_index
 from training.data.character import load_character
 from training.data.seglabels import SEGMENT_LABELS, character_labels, face_labels
-from training.data.split import load_split
+from training.data.split import load_split, source_of
+
+# sources built by training.data.sources whose characters are summarised per source, not listed one by one
+# (their own pages under docs/dataset/ describe them); the shared folder's files (.b3d included) are listed.
+SOURCE_PAGES = {"anny": "dataset/anny.md", "0ad": "dataset/zero_ad.md", "stk": "dataset/supertuxkart.md"}
 
 # one colour per label of SEGMENT_LABELS (head, torso, upper arm, lower arm, hand, upper leg, lower leg, foot)
 LABEL_COLOURS = ("#e6194b", "#3cb44b", "#4363d8", "#f58231", "#911eb4", "#42d4f4", "#f032e6", "#808000")
@@ -90,7 +94,8 @@ def build_report(cache_dir, docs_dir, split_path):
     totals = {"vertices": 0, "welded": 0, "faces": 0, "frames": 0, "unweighted": 0, "bones": 0, "deform": 0,
               "multi_component": 0, "rigid_parts": 0, "animated": 0}
     world_sizes = []
-    for relative_path, entry in sorted(index.items()):
+    shared = {cid: entry for cid, entry in index.items() if source_of(cid) not in SOURCE_PAGES}
+    for relative_path, entry in sorted(shared.items()):
         if entry["status"] != "ok":
             failed.append((relative_path, entry.get("reason", "")))
             continue
@@ -142,9 +147,20 @@ def build_report(cache_dir, docs_dir, split_path):
         "`training/data/loader.py`; schema: `training/data/character.py`) and the check",
         "`python -m training.data.verify --data DATA --cache CACHE`. Do not edit by hand.",
         "",
-        "## Summary",
+        "## Sources",
         "",
-        f"- Character files: {len(index)}; loaded: {len(rows)}; failed: {len(failed)}.",
+        "Every training source, with its licence (`training/split.json` under \"sources\" has the",
+        "same counts). Ids begin with the source's name: the shared folder's relative paths,",
+        "`anny/...`, `0ad/...`, `stk/...`. Vertices, bones and parts: min / median / max per source.",
+        "",
+        "| source | characters | in train / validation / test | generated | licence | vertices | bones "
+        "| parts | humanoids | page |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+        *source_rows(index, split),
+        "",
+        "## Summary of the shared folder",
+        "",
+        f"- Character files: {len(shared)}; loaded: {len(rows)}; failed: {len(failed)}.",
         f"- Imported vertices in all: {totals['vertices']} ({totals['welded']} after welding identical "
         "positions: glTF and FBX imports split vertices at UV and normal seams); "
         f"triangles: {totals['faces']}.",
@@ -205,6 +221,35 @@ def build_report(cache_dir, docs_dir, split_path):
     ]
     (docs_dir / "DATASET.md").write_text("\n".join(lines))
     return len(humanoids)
+
+
+def source_rows(index, split):
+    """One markdown row per source: counts per subset, licence and size ranges from the index entries."""
+    subset_of = {cid: name for name in ("train", "validation", "test") for cid in split[name]}
+    table = split.get("sources", {})
+    humanoid = set(split.get("humanoid", []))
+    by_source = {}
+    for cid, entry in sorted(index.items()):
+        if entry["status"] == "ok":
+            by_source.setdefault(source_of(cid), []).append((cid, entry))
+    rows = []
+    for name, members in sorted(by_source.items(), key=lambda item: -len(item[1])):
+        counts = [sum(subset_of.get(cid) == subset for cid, _ in members)
+                  for subset in ("train", "validation", "test")]
+
+        def spread(key, members=members):
+            values = np.array([entry[key] for _, entry in members if key in entry])
+            return f"{values.min()} / {int(np.median(values))} / {values.max()}" if len(values) else "-"
+
+        info = table.get(name, {})
+        page = f"[{SOURCE_PAGES[name]}]({SOURCE_PAGES[name]})" if name in SOURCE_PAGES else "below"
+        rows.append(
+            f"| `{name}` | {len(members)} | {' / '.join(map(str, counts))} | "
+            f"{'yes' if info.get('generated') else 'no'} | {info.get('licence', '-')} | "
+            f"{spread('n_vertices')} | {spread('n_bones')} | {spread('n_parts')} | "
+            f"{sum(cid in humanoid for cid, _ in members)} | {page} |"
+        )
+    return rows
 
 
 def main(argv=None):
