@@ -20,7 +20,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import cagenet_addon  # noqa: E402
 from cagenet_addon.properties import SEG_CHECKPOINT_ENV, SKIN_CHECKPOINT_ENV  # noqa: E402
 
-# A small cage keeps every engine run in the tests to a few seconds.
+# A small cage keeps every engine run in the tests to a few seconds. It is recorded in the test
+# checkpoints as the budget they were "trained with", so the tests run Skin, Segment and Show Cage at
+# their default Cage Faces (0: the checkpoint's budget), the path users run.
 TEST_CAGE_FACES = 2000
 
 
@@ -35,7 +37,6 @@ def registered_addon():
 def fresh_scene():
     """Every test starts from Blender's factory scene (cube, camera, light) with the add-on's defaults."""
     bpy.ops.wm.read_homefile(app_template="")
-    bpy.context.scene.cagenet_skin.cage_faces = TEST_CAGE_FACES
     yield
 
 
@@ -65,6 +66,7 @@ def write_untrained_checkpoint(path, kind, seed):
         "training": {
             "untrained": True,
             "note": f"seeded random parameters (seed {seed}) for add-on tests only",
+            "hyper_parameters": {"cage_faces": TEST_CAGE_FACES},
         },
         "metrics": {},
     }

@@ -22,6 +22,12 @@ CHARACTER_BONES = {
     "shin.R": ((-0.1, 0.0, 0.5), (-0.1, 0.0, 0.05), "thigh.R", True),
 }
 DEFORM_BONES = [name for name, (_, _, _, deform) in CHARACTER_BONES.items() if deform]
+# IK pole targets as importers leave them (Deform on), 1 in front of the knees: outside the character's
+# box grown by 10% (the sword reaches 0.62 forward), one hanging from a thigh, one from the control bone.
+POLE_TARGETS = {
+    "PoleTarget.L": ((0.1, -1.0, 0.5), (0.1, -1.1, 0.5), "thigh.L", True),
+    "PoleTarget.R": ((-0.1, -1.0, 0.5), (-0.1, -1.1, 0.5), "root_ctrl", True),
+}
 
 
 def make_armature(name="Rig", bones=CHARACTER_BONES, location=(0.0, 0.0, 0.0)):
@@ -122,8 +128,8 @@ def as_soup(vertices, faces):
     return soup_vertices, np.arange(len(soup_vertices)).reshape(-1, 3)
 
 
-def make_character(location=(0.0, 0.0, 0.0)):
-    """A multi-object capsule character: armature 'Rig' and eight mesh parts, some of them wild.
+def make_character(location=(0.0, 0.0, 0.0), bones=CHARACTER_BONES):
+    """A multi-object capsule character: armature 'Rig' (with `bones`) and eight mesh parts, some wild.
 
     Parts: Body, Head, Arm.L, Arm.R, Legs (both legs, two components), Eyes (two spheres inside the
     head), Belt (a triangle soup with flipped faces around the hips), Sword (a box parented to the right
@@ -135,7 +141,7 @@ def make_character(location=(0.0, 0.0, 0.0)):
     meshes : list of bpy.types.Object
     """
     offset = np.asarray(location, dtype=np.float64)
-    armature = make_armature(location=location)
+    armature = make_armature(bones=bones, location=location)
     parts = {
         "Body": capsule(0.2, (0, 0, 0.9), (0, 0, 1.6)),
         "Head": uv_sphere(0.17, (0, 0, 1.75)),
@@ -167,6 +173,34 @@ def make_character(location=(0.0, 0.0, 0.0)):
     meshes.append(sword)
     bpy.context.view_layer.update()
     return armature, meshes
+
+
+def pose_with_action(armature, name="Walk"):
+    """Key a pose at frames 1 and 20 on several bones (the right forearm, which carries the sword, too) and
+    go to frame 1, as glTF and FBX importers leave an animated character.
+
+    Returns
+    -------
+    bpy.types.Action
+    """
+    poses = {
+        "spine": (0.96, 0.2, 0.0, 0.2),
+        "lower_arm.R": (0.8, 0.0, 0.6, 0.0),
+        "thigh.L": (0.9, -0.43, 0.0, 0.0),
+        "root_ctrl": (0.98, 0.0, 0.0, 0.2),
+    }
+    for bone_name, quaternion in poses.items():
+        pose_bone = armature.pose.bones[bone_name]
+        pose_bone.rotation_mode = "QUATERNION"
+        pose_bone.rotation_quaternion = quaternion
+        pose_bone.location = (0.0, 0.05, 0.0)
+        for frame in (1, 20):
+            pose_bone.keyframe_insert("rotation_quaternion", frame=frame)
+            pose_bone.keyframe_insert("location", frame=frame)
+    action = armature.animation_data.action
+    action.name = name
+    bpy.context.scene.frame_set(1)
+    return action
 
 
 def select(objects, active):

@@ -16,7 +16,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def run_batch(*arguments):
-    command = [sys.executable, "-m", "cagenet_addon.batch", *map(str, arguments), "--cage-faces", "2000"]
+    command = [sys.executable, "-m", "cagenet_addon.batch", *map(str, arguments)]  # the default budget
     return subprocess.run(
         command, cwd=REPO, env=os.environ.copy(), capture_output=True, text=True, timeout=300
     )

@@ -82,6 +82,31 @@ def test_preview_moves_the_mesh_and_stop_restores_everything(rig_with_rigid_weig
         np.testing.assert_allclose(after["pose"][name][1], matrix, atol=1e-6, err_msg=name)
 
 
+def test_preview_of_an_armature_in_rest_position_moves_it_and_puts_rest_position_back(
+    rig_with_rigid_weights,
+):
+    armature, _ = rig_with_rigid_weights
+    rigs.pose_with_action(armature)
+    armature.data.pose_position = "REST"  # as Skin used to ask: Preview must still show the motion
+    scene = bpy.context.scene
+    before = user_state(armature, scene)
+    body = bpy.data.objects["Body"]
+    rest = scene_io.mesh_world_arrays(body)[0]
+    assert bpy.ops.object.cagenet_preview(action="START") == {"FINISHED"}
+    assert armature.data.pose_position == "POSE"
+    scene.frame_set(
+        1 + rigs.DEFORM_BONES.index("spine") * preview.FRAMES_PER_BONE + preview.FRAMES_PER_BONE // 3
+    )
+    assert np.linalg.norm(evaluated_world_vertices(body) - rest, axis=1).max() > 0.1
+    assert bpy.ops.object.cagenet_preview(action="STOP") == {"FINISHED"}
+    after = user_state(armature, scene)
+    assert armature.data.pose_position == "REST"
+    assert (after["action"], after["frames"]) == (before["action"], before["frames"]) == ("Walk", (1, 1, 250))
+    for name, (mode, matrix) in before["pose"].items():
+        assert after["pose"][name][0] == mode, name
+        np.testing.assert_allclose(after["pose"][name][1], matrix, atol=1e-6, err_msg=name)
+
+
 def test_preview_without_an_action_restores_no_action(rig_with_rigid_weights):
     armature, _ = rig_with_rigid_weights
     bpy.context.scene.frame_set(1)

@@ -51,25 +51,23 @@ def test_every_setting_and_operator_has_a_tooltip():
         assert {"REGISTER", "UNDO"} <= cls.bl_options, cls.bl_idname
 
 
-def test_defaults_match_the_paper_and_game_engines():
+def test_defaults_match_the_paper_the_engine_and_game_engines():
+    import inspect
+
+    import cagenet_engine
+
     props = bpy.context.scene.cagenet_skin
     defaults = properties.SkinSettings()
     assert (defaults.cage_faces, defaults.eps, defaults.max_influences) == (0, 0.01, 4)
-    # the post-processing the evaluation measures as "ours, add-on defaults" (training/evaluate.py)
-    from cagenet_engine.pipeline import RIGGING_MAX_INFLUENCES, RIGGING_PRUNE_THRESHOLD
-
+    # SkinSettings writes the engine's rigging defaults out (reading them would load the engine at
+    # registration): they must stay the engine's, the post-processing the evaluation measures as "ours,
+    # add-on defaults" (training/evaluate.py)
     assert (defaults.max_influences, defaults.prune_threshold) == (
-        RIGGING_MAX_INFLUENCES,
-        RIGGING_PRUNE_THRESHOLD,
+        cagenet_engine.RIGGING_MAX_INFLUENCES,
+        cagenet_engine.RIGGING_PRUNE_THRESHOLD,
     )
-    for name in (
-        "max_influences",
-        "prune_threshold",
-        "normalise",
-        "deform_only",
-        "keep_locked",
-        "write_mode",
-    ):
+    assert defaults.eps == inspect.signature(cagenet_engine.skin_weights).parameters["eps"].default
+    for name in properties.CAGENET_PG_settings.__annotations__:
         expected = getattr(defaults, name)
         if isinstance(expected, float):  # FloatProperty stores float32
             expected = pytest.approx(expected, rel=1e-6)

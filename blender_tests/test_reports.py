@@ -62,21 +62,18 @@ def test_no_deform_bones(character):
     assert_refused("Armature 'Rig' has no deform bones .*: enable Deform on the bones to skin")
 
 
-def test_posed_armature(character):
+@pytest.mark.parametrize(
+    ("transform", "value"), [("location", (0.0, 0.0, 3.0)), ("scale", (100.0, 100.0, 100.0))]
+)
+def test_armature_in_another_frame_than_its_meshes(character, checkpoints, transform, value):
     armature, meshes = character
-    armature.pose.bones["spine"].rotation_quaternion = (0.9, 0.1, 0.0, 0.0)
-    rigs.select([*meshes, armature], armature)
-    assert_refused(r"Armature 'Rig' is posed \(bones spine\): set Pose Position to Rest Position")
-
-
-def test_posed_armature_shown_in_rest_position_is_accepted_until_the_engine(character, monkeypatch):
-    armature, meshes = character
-    armature.pose.bones["spine"].rotation_quaternion = (0.9, 0.1, 0.0, 0.0)
-    armature.data.pose_position = "REST"
-    monkeypatch.setenv(SKIN_CHECKPOINT_ENV, "/nonexistent/skin.npz")
-    rigs.select([*meshes, armature], armature)
-    pytest.importorskip("cagenet_engine.pipeline", reason="needs cagenet_engine.pipeline")
-    assert_refused("checkpoint")  # got past the pose check; the engine then refuses the missing file
+    setattr(armature, transform, value)  # an armature moved off its character, or in centimetres
+    body = [o for o in meshes if o.name != "Sword"]  # the sword hangs from a bone: it moves along
+    rigs.select([*body, armature], armature)
+    assert_refused(
+        r"11 of 11 bones lie entirely outside the mesh's bounding box .*: the armature and the mesh are not "
+        r"in the same frame\. .*apply the object transforms"
+    )
 
 
 def test_edit_mode(character):
@@ -97,11 +94,11 @@ def test_only_empty_meshes(character):
 
 
 def test_huge_mesh(character):
-    import cagenet_engine.mesh as engine_mesh
+    import cagenet_engine
 
     armature, _ = character
     mesh = bpy.data.meshes.new("Huge")
-    mesh.vertices.add(engine_mesh.MAX_VERTICES + 1)
+    mesh.vertices.add(cagenet_engine.MAX_VERTICES + 1)
     huge = bpy.data.objects.new("Huge", mesh)
     bpy.context.scene.collection.objects.link(huge)
     rigs.select([huge, armature], armature)

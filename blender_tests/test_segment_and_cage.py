@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import rigs
 
+import cagenet_engine
 from cagenet_addon import core, scene_io
 
 
@@ -43,7 +44,9 @@ def closed_manifold(obj):
     return bool((counts == 2).all())
 
 
-def test_show_cage_makes_one_wireframe_cage_around_the_selection():
+def test_show_cage_makes_one_wireframe_cage_around_the_selection(checkpoints):
+    import igl
+
     armature, meshes = rigs.make_character()
     rigs.select([*meshes, armature], armature)
     assert bpy.ops.object.cagenet_show_cage() == {"FINISHED"}
@@ -51,13 +54,19 @@ def test_show_cage_makes_one_wireframe_cage_around_the_selection():
     assert len(cages) == 1
     cage = cages[0]
     assert cage.display_type == "WIRE" and cage.hide_render and cage.show_in_front
-    assert 0 < len(cage.data.polygons) <= 2 * bpy.context.scene.cagenet_skin.cage_faces
+    # Cage Faces 0 (the default): the budget the skinning checkpoint records (the test one: 2000), up to twice
+    budget = cagenet_engine.trained_cage_faces(checkpoints[0])
+    assert budget == 2000 and 0 < len(cage.data.polygons) <= 2 * budget
     assert closed_manifold(cage)
     mesh_points = scene_io.merge_objects(meshes).vertices
-    cage_points = scene_io.mesh_world_arrays(cage)[0]
+    cage_points, cage_faces = scene_io.mesh_world_arrays(cage)
     assert (cage_points.min(axis=0) < mesh_points.min(axis=0)).all()
     assert (cage_points.max(axis=0) > mesh_points.max(axis=0)).all()
-    assert cage["encloses"] in (True, False, 0, 1) and cage["eps"] >= 0.01 - 1e-9
+    # What the cage says about itself holds: every vertex of the character is inside it (winding >= 0.5).
+    winding = igl.fast_winding_number(cage_points, cage_faces, mesh_points)
+    assert cage["encloses"] is True and winding.min() >= 0.5
+    assert abs(cage["min_winding"] - winding.min()) < 0.01
+    assert cage["eps"] >= 0.01 - 1e-9
     # Asked again, it replaces the first cage, and the cage is never part of the next selection.
     rigs.select([*meshes, cage, armature], armature)
     assert bpy.ops.object.cagenet_show_cage() == {"FINISHED"}

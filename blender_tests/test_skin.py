@@ -1,10 +1,14 @@
 """Skin on a multi-object character with wild parts, through the operator, on the real engine path.
 
 The checkpoint is the untrained test one (conftest.py): these tests check what Skin writes into the
-scene (groups, sums, influences, modifier, parent, deformation, locks, modes), not weight quality.
+scene (groups, sums, influences, modifier, parent, deformation, locks, modes, posed rigs, bones outside
+the mesh, cancel), not weight quality.
 """
 
+import threading
+import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import bpy
 import numpy as np
@@ -13,8 +17,8 @@ import rigs
 from test_preview import evaluated_world_vertices
 
 import cagenet_engine
-from cagenet_addon import scene_io
-from cagenet_addon.properties import SKIN_CHECKPOINT_ENV
+from cagenet_addon import core, operators, scene_io
+from cagenet_addon.properties import SKIN_CHECKPOINT_ENV, settings_from_context
 
 
 def bone_weights(obj):
@@ -148,8 +152,7 @@ def test_without_a_shipped_checkpoint_skin_says_so_and_writes_nothing(monkeypatc
 
 @pytest.mark.skipif(not SHIPPED_SKIN.is_file(), reason="needs the trained cagenet_engine/checkpoints/skin")
 def test_shipped_checkpoint_gives_each_limb_its_own_bones(monkeypatch):
-    monkeypatch.delenv(SKIN_CHECKPOINT_ENV, raising=False)
-    bpy.context.scene.cagenet_skin.cage_faces = 12000
+    monkeypatch.delenv(SKIN_CHECKPOINT_ENV, raising=False)  # every setting at its default
     armature, meshes = rigs.make_character()
     rigs.select([*meshes, armature], armature)
     assert bpy.ops.object.cagenet_skin() == {"FINISHED"}
@@ -167,3 +170,193 @@ def test_shipped_checkpoint_gives_each_limb_its_own_bones(monkeypatch):
         dominant = np.array(rigs.DEFORM_BONES)[weights.argmax(axis=1)]
         share = np.isin(dominant, sorted(bones)).mean()
         assert share >= 0.8, f"{part}: only {share:.0%} of vertices are dominated by {sorted(bones)}"
+
+
+def user_state(armature):
+    """What the user sees of an armature's animation: action, frame, Pose Position, every bone's pose."""
+    animation = armature.animation_data
+    return {
+        "action": animation.action.name if animation is not None and animation.action else None,
+        "frame": bpy.context.scene.frame_current,
+        "pose_position": armature.data.pose_position,
+        "pose": {bone.name: np.array(bone.matrix_basis) for bone in armature.pose.bones},
+    }
+
+
+def assert_same_user_state(after, before):
+    assert {k: v for k, v in after.items() if k != "pose"} == {k: v for k, v in before.items() if k != "pose"}
+    for name, matrix in before["pose"].items():
+        np.testing.assert_array_equal(after["pose"][name], matrix, err_msg=name)
+
+
+def posed_character():
+    """The test character posed by an action at frame 1, plus an unkeyed change on top of it (which any
+    re-evaluation of the action would undo), as an imported animated character arrives."""
+    armature, meshes = rigs.make_character()
+    rigs.pose_with_action(armature)
+    armature.pose.bones["spine"].location = (0.0, 0.0, 0.03)
+    return armature, meshes
+
+
+def all_weights(meshes):
+    return {obj.name: bone_weights(obj)[0] for obj in meshes}
+
+
+def test_a_posed_armature_is_skinned_in_its_rest_pose_and_left_as_it_was(checkpoints):
+    armature, meshes = rigs.make_character()
+    rest_vertices = {o.name: scene_io.mesh_world_arrays(o)[0] for o in meshes}
+    rigs.select([*meshes, armature], armature)
+    assert bpy.ops.object.cagenet_skin() == {"FINISHED"}
+    at_rest = all_weights(meshes)
+
+    bpy.ops.wm.read_homefile(app_template="")
+    armature, meshes = posed_character()
+    sword = bpy.data.objects["Sword"]  # parented to the posed right forearm: shown away from its rest place
+    assert np.abs(scene_io.mesh_world_arrays(sword)[0] - rest_vertices["Sword"]).max() > 0.1
+    before = user_state(armature)
+    rigs.select([*meshes, armature], armature)
+    assert bpy.ops.object.cagenet_skin() == {"FINISHED"}
+    assert_same_user_state(user_state(armature), before)
+    for name, weights in all_weights(meshes).items():
+        np.testing.assert_allclose(weights, at_rest[name], atol=1e-6, err_msg=name)
+    # Skinned in the rest pose, the sword (now moved by its weights) sits at its rest place at rest.
+    armature.data.pose_position = "REST"
+    np.testing.assert_allclose(evaluated_world_vertices(sword), rest_vertices["Sword"], atol=1e-5)
+
+
+def test_segment_reads_a_posed_rig_in_its_rest_pose_and_leaves_it_posed(checkpoints):
+    armature, meshes = rigs.make_character()
+    at_rest = scene_io.merge_objects(meshes).vertices
+    rigs.pose_with_action(armature)
+    before = user_state(armature)
+    settings = settings_from_context(bpy.context)
+    np.testing.assert_allclose(core.prepare_segment(meshes, settings).merged.vertices, at_rest, atol=1e-6)
+    assert np.abs(scene_io.merge_objects(meshes).vertices - at_rest).max() > 0.1  # the sword, posed
+    rigs.select(meshes, meshes[0])
+    assert bpy.ops.object.cagenet_segment() == {"FINISHED"}
+    assert_same_user_state(user_state(armature), before)
+
+
+def test_bones_outside_the_mesh_get_empty_groups_and_one_warning(checkpoints, capfd):
+    armature, meshes = rigs.make_character(bones={**rigs.CHARACTER_BONES, **rigs.POLE_TARGETS})
+    rigs.select([*meshes, armature], armature)
+    assert bpy.ops.object.cagenet_skin() == {"FINISHED"}
+    output = capfd.readouterr().out
+    warnings = [line for line in output.splitlines() if "lie outside the mesh" in line]
+    assert len(warnings) == 1, output
+    assert (
+        "2 bones lie outside the mesh, so Skin gave them no weight: 'PoleTarget.L', 'PoleTarget.R'"
+        in (warnings[0])
+    )
+    assert "untick Deform on them" in warnings[0]
+    assert f"{len(rigs.DEFORM_BONES)} bones of 'Rig'" in output
+    for obj in meshes:
+        assert {g.name for g in obj.vertex_groups} == {*rigs.DEFORM_BONES, *rigs.POLE_TARGETS}, obj.name
+        assert not scene_io.read_group_weights(obj, list(rigs.POLE_TARGETS)).any(), obj.name
+        weights, _ = bone_weights(obj)
+        np.testing.assert_allclose(weights.sum(axis=1), 1.0, atol=1e-5, err_msg=obj.name)
+    # As the warning says: with Deform unticked on them, Skin runs without it.
+    for name in rigs.POLE_TARGETS:
+        armature.data.bones[name].use_deform = False
+    assert bpy.ops.object.cagenet_skin() == {"FINISHED"}
+    assert "lie outside the mesh" not in capfd.readouterr().out
+
+
+def skin_fingerprint(meshes):
+    """What Skin may write on the meshes: groups with their weights, modifiers, parents."""
+    return {
+        o.name: (
+            [g.name for g in o.vertex_groups],
+            [m.type for m in o.modifiers],
+            o.parent,
+            o.parent_type,
+            scene_io.read_group_weights(o, [g.name for g in o.vertex_groups]).tobytes(),
+        )
+        for o in meshes
+    }
+
+
+def test_a_progress_callback_that_raises_cancels_before_any_write(checkpoints):
+    armature, meshes = posed_character()
+    meshes[0].vertex_groups.new(name="spine").add([0, 1], 0.5, "REPLACE")
+    before, state = skin_fingerprint(meshes), user_state(armature)
+    stages = []
+
+    def progress(stage, fraction):
+        stages.append(stage)
+        if stage == "mapping":  # the engine's last long stage: everything but the writing is done
+            raise core.Cancelled("the user pressed Esc")
+
+    with pytest.raises(core.Cancelled):
+        core.skin(armature, meshes, settings_from_context(bpy.context), progress)
+    assert stages[-3:] == ["features", "network", "mapping"]
+    assert skin_fingerprint(meshes) == before
+    assert_same_user_state(user_state(armature), state)
+
+
+def event(kind, value="PRESS"):
+    return SimpleNamespace(type=kind, value=value)
+
+
+@pytest.mark.parametrize("title", ["Skin", "Segment"])
+def test_esc_cancels_a_running_skin_or_segment_and_leaves_the_scene_as_it_was(checkpoints, title):
+    armature, meshes = posed_character()
+    before, state = skin_fingerprint(meshes), user_state(armature)
+    materials = len(bpy.data.materials)
+    settings = settings_from_context(bpy.context)
+    if title == "Skin":
+        prepared = core.prepare_skin(armature, meshes, settings)
+    else:
+        prepared = core.prepare_segment(meshes, settings)
+    held = threading.Event()
+    compute = prepared.compute
+
+    def held_compute(progress):  # the worker waits until Esc was pressed, then goes on as it would
+        held.wait(60)
+        compute(progress)
+
+    prepared.compute = held_compute
+    reports = []
+    run = operators.ModalRun(title, prepared, str, lambda kind, message: reports.append((kind, message)))
+    run.start(bpy.context)
+    assert run.handle(bpy.context, event("TIMER", "NOTHING")) == {"RUNNING_MODAL"}
+    assert run.handle(bpy.context, event("LEFTMOUSE")) == {"RUNNING_MODAL"}  # held back: no edits meanwhile
+    assert run.handle(bpy.context, event("WHEELUPMOUSE")) == {"PASS_THROUGH"}  # looking around is fine
+    assert run.handle(bpy.context, event("ESC")) == {"CANCELLED"}
+    assert reports == [({"INFO"}, f"{title} cancelled: nothing was changed")]
+    held.set()
+    run.worker.join(60)
+    assert run.worker.done and isinstance(run.worker.error, core.Cancelled)  # it stopped at the next stage
+    assert skin_fingerprint(meshes) == before and len(bpy.data.materials) == materials
+    assert all(scene_io.SEGMENT_ATTRIBUTE not in o.data.attributes for o in meshes)
+    assert_same_user_state(user_state(armature), state)
+
+
+def test_a_modal_skin_computes_on_a_worker_thread_and_writes_when_done(checkpoints):
+    armature, meshes = posed_character()
+    state = user_state(armature)
+    prepared = core.prepare_skin(armature, meshes, settings_from_context(bpy.context))
+    threads = []
+    compute = prepared.compute
+
+    def recorded_compute(progress):
+        threads.append(threading.current_thread())
+        compute(progress)
+
+    prepared.compute = recorded_compute
+    reports = []
+    run = operators.ModalRun(
+        "Skin", prepared, lambda report: f"to {report.n_bones} bones", lambda *r: reports.append(r)
+    )
+    run.start(bpy.context)
+    outcome, deadline = {"RUNNING_MODAL"}, time.monotonic() + 120
+    while outcome == {"RUNNING_MODAL"} and time.monotonic() < deadline:
+        assert not any(o.vertex_groups for o in meshes)  # nothing is written while the engine runs
+        time.sleep(0.05)
+        outcome = run.handle(bpy.context, event("TIMER", "NOTHING"))
+    assert outcome == {"FINISHED"}
+    assert threads and threads[0] is not threading.main_thread()
+    assert reports[-1] == ({"INFO"}, f"to {len(rigs.DEFORM_BONES)} bones")
+    for obj in meshes:
+        np.testing.assert_allclose(bone_weights(obj)[0].sum(axis=1), 1.0, atol=1e-5, err_msg=obj.name)
+    assert_same_user_state(user_state(armature), state)

@@ -182,14 +182,9 @@ def rig_file(path, out_dir, settings, *, strip=False, progress=None):
     armature, meshes = choose_rig(scene)
     if strip:
         strip_weights(meshes)
-    # Imported characters often hold an animation: skin in the rest pose, then show the file as it was.
-    pose_position = armature.data.pose_position
-    armature.data.pose_position = "REST"
-    bpy.context.view_layer.update()
-    try:
-        report = core.skin(armature, meshes, settings, progress)
-    finally:
-        armature.data.pose_position = pose_position
+    # Imported characters often hold an animation: core.skin reads and writes in the rest pose and leaves
+    # the pose, action, frame and Pose Position as they were, as the Skin button does.
+    report = core.skin(armature, meshes, settings, progress)
     out_dir.mkdir(parents=True, exist_ok=True)
     bpy.ops.wm.save_as_mainfile(filepath=str(out_dir / f"{path.stem}.blend"), check_existing=False)
     note = "; ".join(report.warnings)

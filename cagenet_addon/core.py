@@ -1,8 +1,17 @@
 """Skin, Segment and Show Cage on Blender objects, with no UI: the operators and the batch call these.
 
-Every check runs, and the engine computes everything, before the first write to the scene, so a failure
-leaves the scene as it was. Problems the user must fix raise `CageSkinError` with a message that says
-what is wrong and what to do; engine errors (bad geometry, no trained checkpoint) pass through unchanged.
+Skin and Segment run in three steps, so the operators can compute off Blender's main thread:
+`prepare_skin` / `prepare_segment` check the input and read the meshes and bones (main thread, bpy);
+`.compute(progress)` runs the engine on those arrays (pure numpy: any thread, never bpy); `.write()` puts
+the result into the scene (main thread). `skin` and `segment` run the three in a row.
+
+Everything is read and written in the rest pose: every armature that moves the meshes (or that they are
+skinned to) is switched to Rest Position for the reading and for the writing and switched back at once, so
+the user's pose, action, frame and Pose Position are exactly as they were. Every check runs, and the engine
+computes everything, before the first write to the scene, so a failure, or a progress callback that
+raises (`Cancelled`), leaves the scene as it was. Problems the user must fix raise `CageSkinError` with a
+message that says what is wrong and what to do; engine errors (bad geometry, no trained checkpoint, an
+armature in another frame than its mesh) pass through unchanged.
 """
 
 import time
@@ -34,6 +43,10 @@ SEGMENT_COLOURS = (
 
 class CageSkinError(Exception):
     """Input the user must fix; the message says what is wrong and what to do."""
+
+
+class Cancelled(Exception):
+    """Raised from a progress callback to stop a run before it writes anything (the user pressed Esc)."""
 
 
 @dataclass
@@ -165,7 +178,7 @@ def check_writable(meshes):
 
 def check_meshes(meshes, report):
     """Refuse meshes the engine cannot take, warn about what is ignored; returns the meshes to use."""
-    import cagenet_engine.mesh as engine_mesh
+    import cagenet_engine  # cheap: the limits live in its light mesh module
 
     usable = []
     for obj in meshes:
@@ -187,10 +200,10 @@ def check_meshes(meshes, report):
         raise CageSkinError("No mesh with vertices is selected: select the character's meshes")
     n_vertices = sum(len(o.data.vertices) for o in usable)
     n_faces = sum(len(o.data.polygons) for o in usable)
-    if n_vertices > engine_mesh.MAX_VERTICES or n_faces > engine_mesh.MAX_FACES:
+    if n_vertices > cagenet_engine.MAX_VERTICES or n_faces > cagenet_engine.MAX_FACES:
         raise CageSkinError(
             f"The selection is too large: {n_vertices:,} vertices and {n_faces:,} faces, above the limit "
-            f"of {engine_mesh.MAX_VERTICES:,} vertices / {engine_mesh.MAX_FACES:,} faces. Skin a "
+            f"of {cagenet_engine.MAX_VERTICES:,} vertices / {cagenet_engine.MAX_FACES:,} faces. Skin a "
             "decimated copy and transfer the weights (Data Transfer modifier), or skin fewer parts at once"
         )
     if n_vertices > SLOW_VERTEX_COUNT:
@@ -198,22 +211,135 @@ def check_meshes(meshes, report):
     return usable
 
 
-def check_rest_pose(armature):
-    """Refuse an armature shown in a pose: the weights are fitted to the rest pose."""
-    if armature.data.pose_position != "POSE" or armature.pose is None:
-        return
-    identity = np.eye(4)
-    posed = [
-        bone.name
-        for bone in armature.pose.bones
-        if not np.allclose(np.array(bone.matrix_basis), identity, atol=1e-6)
-    ]
-    if posed:
-        shown = ", ".join(posed[:5]) + (f" and {len(posed) - 5} more" if len(posed) > 5 else "")
-        raise CageSkinError(
-            f"Armature '{armature.name}' is posed (bones {shown}): set Pose Position to Rest Position "
-            "in the armature's properties, or clear the pose (Pose Mode, Alt+G, Alt+R, Alt+S)"
-        )
+def posing_armatures(objects):
+    """Armatures whose pose moves these objects: their parents at any depth and their constraints' targets.
+
+    Returns
+    -------
+    list of bpy.types.Object of type ARMATURE, without repeats
+    """
+    found = {}
+    for obj in objects:
+        link = obj
+        while link is not None:
+            candidates = [link.parent, *(getattr(c, "target", None) for c in link.constraints)]
+            for candidate in candidates:
+                if candidate is not None and candidate.type == "ARMATURE":
+                    found[candidate] = None
+            link = link.parent
+    return list(found)
+
+
+@contextmanager
+def rest_position(armatures):
+    """Show `armatures` in their rest position while the block runs, then put Pose Position back.
+
+    Only Pose Position is switched, and back: each bone's pose (matrix_basis), the action and the frame
+    are never written, so once the block ends the scene shows exactly what it showed before. Inside it,
+    `matrix_world` of objects parented to a bone (or constrained to one) is their rest-pose placement.
+    """
+    switched = []
+    try:
+        for data in dict.fromkeys(a.data for a in armatures):
+            if data.pose_position == "REST":
+                continue
+            try:
+                data.pose_position = "REST"
+            except AttributeError as error:  # linked armature data cannot be changed
+                raise CageSkinError(
+                    f"Armature '{data.name}' is shown in a pose and cannot be switched to its rest position "
+                    f"here ({error}); set its Pose Position to Rest Position in the file it comes from, or "
+                    "make it local (Object > Relations > Make Local)"
+                ) from None
+            switched.append(data)
+        if switched:
+            bpy.context.view_layer.update()
+        yield
+    finally:
+        for data in switched:
+            data.pose_position = "POSE"
+        if switched:
+            bpy.context.view_layer.update()
+
+
+def load_engine():
+    """Import the engine and what its cage step imports on first use; call it on the main thread.
+
+    The runs' `compute` may then go to a worker thread (`prepare_skin` and `prepare_segment` call this).
+
+    Returns
+    -------
+    the `cagenet_engine` module
+    """
+    # pymeshlab is first imported inside the cage's decimation; first imported on a worker thread, it
+    # corrupted the heap at interpreter exit in 2 of 8 runs (none of 12 when imported here first).
+    import pymeshlab  # noqa: F401
+
+    import cagenet_engine
+
+    cagenet_engine.skin_weights  # noqa: B018  (the first access imports scipy, numba and the pipeline)
+    return cagenet_engine
+
+
+def without_bones(parents, keep):
+    """Parent indices of the kept bones: a bone whose parent is left out takes its nearest kept ancestor.
+
+    Parameters
+    ----------
+    parents : (B,) int64, -1 for a root
+    keep : (B,) bool
+
+    Returns
+    -------
+    (K,) int64 into the K kept bones, -1 for a root
+    """
+    new_index = np.full(len(parents), -1, dtype=np.int64)
+    new_index[keep] = np.arange(int(np.count_nonzero(keep)))
+    kept_parents = []
+    for bone in np.flatnonzero(keep):
+        ancestor = parents[bone]
+        while ancestor >= 0 and not keep[ancestor]:
+            ancestor = parents[ancestor]
+        kept_parents.append(new_index[ancestor] if ancestor >= 0 else -1)
+    return np.asarray(kept_parents, dtype=np.int64)
+
+
+def bones_outside_warning(names, deform_only):
+    """The one warning naming the bones that lie outside the mesh and got no weight."""
+    shown = ", ".join(f"'{name}'" for name in names[:8]) + (
+        f" and {len(names) - 8} more" if len(names) > 8 else ""
+    )
+    silence = (
+        "untick Deform on them (Bone Properties > Deform) to skin without this warning"
+        if deform_only
+        else "untick Deform on them and turn Deform Bones Only back on to skin without this warning"
+    )
+    return (
+        f"{len(names)} bones lie outside the mesh, so Skin gave them no weight: {shown}. IK pole targets, "
+        f"controls and helpers usually do; {silence}"
+    )
+
+
+def _check_unchanged(merged, what, armature=None):
+    """Refuse to write when an object read at the start was deleted or changed while the engine ran."""
+    if armature is not None:
+        try:
+            armature.name  # noqa: B018  (raises ReferenceError once the object is deleted)
+        except ReferenceError:
+            raise CageSkinError(
+                f"The armature was deleted while {what} ran: nothing was written; run {what} again"
+            ) from None
+    for obj, (a, b) in zip(merged.objects, merged.vertex_ranges, strict=True):
+        try:
+            n_vertices = len(obj.data.vertices)
+        except ReferenceError:
+            n_vertices = None
+        if n_vertices != b - a:
+            raise CageSkinError(
+                f"A mesh changed while {what} ran ({b - a:,} vertices when it started, "
+                f"{'deleted' if n_vertices is None else f'{n_vertices:,}'} now): nothing was written; run "
+                f"{what} again"
+            )
 
 
 def object_weights_to_write(obj, names, weights, settings):
@@ -250,12 +376,150 @@ def object_weights_to_write(obj, names, weights, settings):
     return [names[j] for j in keep], np.ascontiguousarray(new[:, keep])
 
 
-def skin(armature, meshes, settings, progress=None):
-    """Skin `meshes` to `armature`: vertex groups, Armature modifier and parent on every mesh.
+class SkinRun:
+    """One Skin run between its three steps; made by `prepare_skin`.
+
+    Attributes
+    ----------
+    armature : bpy.types.Object
+    merged : scene_io.MergedMesh
+        The meshes' rest-pose arrays (n vertices) and objects.
+    names : list of B str
+        The bones that get a vertex group.
+    heads, tails : (B, 3) float64, rest pose, world space
+    parents : (B,) int64
+    weights : (n, B) float32 or None
+        Set by `compute`; zero columns for bones that lie outside the mesh.
+    report : RunReport
+    """
+
+    def __init__(self, armature, bones, meshes, settings, report, progress):
+        self.armature, self.settings, self.report = armature, settings, report
+        self.start = time.perf_counter()
+        self.clock = _StageClock(progress)
+        self.clock("reading meshes", 0.0)
+        with rest_position([armature, *posing_armatures(meshes)]):
+            self.merged = scene_io.merge_objects(meshes)
+            self.names, self.heads, self.tails, self.parents = scene_io.armature_skeleton(armature, bones)
+        self.clock("loading engine", 0.0)
+        load_engine()
+        self.weights = None
+
+    def compute(self, progress=None):
+        """Run the engine on the arrays read (pure numpy: safe on a worker thread, touches no bpy data).
+
+        Parameters
+        ----------
+        progress : callable(stage: str, fraction: float) or None; raising from it (`Cancelled`) stops here
+        """
+        import cagenet_engine
+
+        self.clock.forward = progress
+        self.clock("checking bones", 0.0)
+        settings, merged = self.settings, self.merged
+        skeleton = cagenet_engine.Skeleton(self.names, self.heads, self.tails, self.parents)
+        # Refuses an armature that is not in the mesh's frame; a few bones outside the mesh are dropped.
+        outside = cagenet_engine.bones_outside_mesh(merged.vertices, skeleton)
+        keep = ~outside
+        if outside.any():
+            self.report.warnings.append(
+                bones_outside_warning(
+                    [n for n, o in zip(self.names, outside, strict=True) if o], settings.deform_only
+                )
+            )
+            skeleton = cagenet_engine.Skeleton(
+                [n for n, k in zip(self.names, keep, strict=True) if k],
+                self.heads[keep],
+                self.tails[keep],
+                without_bones(self.parents, keep),
+            )
+        with engine_warnings(self.report):
+            weights = cagenet_engine.skin_weights(
+                merged.vertices,
+                merged.faces,
+                skeleton,
+                part_ids=merged.part_ids,
+                cage_faces=settings.cage_faces or None,
+                eps=settings.eps,
+                max_influences=settings.max_influences or None,
+                prune_threshold=settings.prune_threshold,
+                progress=self.clock,
+                checkpoint=settings.skin_checkpoint,
+            )
+        weights = np.asarray(weights, dtype=np.float32)
+        if weights.shape != (len(merged.vertices), skeleton.n_bones) or not np.isfinite(weights).all():
+            raise RuntimeError(
+                f"the engine returned weights of shape {weights.shape} (expected "
+                f"{(len(merged.vertices), skeleton.n_bones)}) or non-finite values; nothing was written"
+            )
+        self.weights = np.zeros((len(merged.vertices), len(self.names)), dtype=np.float32)
+        self.weights[:, keep] = weights
+        self.report.n_bones = skeleton.n_bones
+
+    def write(self, progress=None):
+        """Write vertex groups, Armature modifier and parent on every mesh (main thread), in the rest pose.
+
+        Returns
+        -------
+        RunReport
+        """
+        if self.weights is None:
+            raise RuntimeError("SkinRun.write before compute: nothing was computed, nothing was written")
+        _check_unchanged(self.merged, "Skin", self.armature)
+        merged, armature, names = self.merged, self.armature, self.names
+        self.clock.forward = progress
+        self.clock("writing vertex groups", 0.0)
+        with rest_position([armature, *posing_armatures(merged.objects)]):
+            plans = [
+                (obj, *object_weights_to_write(obj, names, self.weights[a:b], self.settings))
+                for obj, (a, b) in zip(merged.objects, merged.vertex_ranges, strict=True)
+            ]
+            for obj, group_names, group_weights in plans:
+                scene_io.write_group_weights(obj, group_names, group_weights)
+                scene_io.ensure_armature_modifier(obj, armature)
+                scene_io.parent_keep_transform(obj, armature)
+        self.clock.close()
+        report = self.report
+        report.objects = [o.name for o in merged.objects]
+        report.n_vertices = len(merged.vertices)
+        report.stage_seconds = self.clock.seconds
+        report.seconds = time.perf_counter() - self.start
+        return report
+
+
+def prepare_skin(armature, meshes, settings, progress=None):
+    """Check the input and read meshes and bones in the rest pose (main thread); nothing is written.
 
     Parameters
     ----------
-    armature : bpy.types.Object of type ARMATURE, in its rest pose
+    armature : bpy.types.Object of type ARMATURE, in any pose: its rest pose is used
+    meshes : list of bpy.types.Object of type MESH
+    settings : properties.SkinSettings
+    progress : callable(stage: str, fraction: float) or None
+
+    Returns
+    -------
+    SkinRun, ready for `compute`
+    """
+    report = RunReport()
+    bones = scene_io.skinned_bones(armature, settings.deform_only)
+    if not bones:
+        kind = "deform bones (Bone properties > Deform)" if settings.deform_only else "bones"
+        raise CageSkinError(f"Armature '{armature.name}' has no {kind}: enable Deform on the bones to skin")
+    check_writable(meshes)
+    meshes = check_meshes(meshes, report)
+    return SkinRun(armature, bones, meshes, settings, report, progress)
+
+
+def skin(armature, meshes, settings, progress=None):
+    """Skin `meshes` to `armature`: vertex groups, Armature modifier and parent on every mesh.
+
+    The rest pose is used whatever the armature shows; its pose, action, frame and Pose Position are left
+    as they were. Bones lying outside the mesh (pole targets, say) get empty groups and one warning.
+
+    Parameters
+    ----------
+    armature : bpy.types.Object of type ARMATURE
     meshes : list of bpy.types.Object of type MESH
     settings : properties.SkinSettings
     progress : callable(stage: str, fraction: float) or None; raising from it cancels before any write
@@ -264,117 +528,121 @@ def skin(armature, meshes, settings, progress=None):
     -------
     RunReport
     """
-    import cagenet_engine
+    run = prepare_skin(armature, meshes, settings, progress)
+    run.compute(progress)
+    return run.write(progress)
 
-    start = time.perf_counter()
+
+class SegmentRun:
+    """One Segment run between its three steps; made by `prepare_segment` (see SkinRun).
+
+    Attributes
+    ----------
+    merged : scene_io.MergedMesh
+    logits : (n, L) float32 or None
+        Per-vertex label logits, set by `compute`.
+    report : RunReport
+    """
+
+    def __init__(self, meshes, settings, report, progress):
+        self.settings, self.report = settings, report
+        self.start = time.perf_counter()
+        self.clock = _StageClock(progress)
+        self.clock("reading meshes", 0.0)
+        with rest_position(posing_armatures(meshes)):
+            self.merged = scene_io.merge_objects(meshes)
+        self.clock("loading engine", 0.0)
+        load_engine()
+        self.logits = None
+
+    def compute(self, progress=None):
+        """Run the engine on the arrays read (pure numpy: safe on a worker thread, touches no bpy data)."""
+        import cagenet_engine
+
+        self.clock.forward = progress
+        merged = self.merged
+        with engine_warnings(self.report):
+            _, info = cagenet_engine.segment(
+                merged.vertices,
+                merged.faces,
+                part_ids=merged.part_ids,
+                cage_faces=self.settings.cage_faces or None,
+                progress=self.clock,
+                checkpoint=self.settings.seg_checkpoint,
+                return_info=True,
+            )
+        logits = np.asarray(info["vertex_logits"], dtype=np.float32)
+        n_labels = len(cagenet_engine.SEGMENT_LABELS)
+        if logits.shape != (len(merged.vertices), n_labels) or not np.isfinite(logits).all():
+            raise RuntimeError(
+                f"the engine returned vertex logits of shape {logits.shape} (expected "
+                f"{(len(merged.vertices), n_labels)}) or non-finite values; nothing was written"
+            )
+        self.logits = logits
+
+    def write(self, progress=None):
+        """One coloured material per label and the face attribute on every mesh (main thread).
+
+        Returns
+        -------
+        RunReport
+        """
+        import cagenet_engine
+
+        if self.logits is None:
+            raise RuntimeError("SegmentRun.write before compute: nothing was computed, nothing was written")
+        _check_unchanged(self.merged, "Segment")
+        merged = self.merged
+        self.clock.forward = progress
+        self.clock("writing materials", 0.0)
+        per_face = [
+            scene_io.face_labels(obj, self.logits[a:b])
+            for obj, (a, b) in zip(merged.objects, merged.vertex_ranges, strict=True)
+        ]
+        materials = [
+            scene_io.segment_material(label, colour)
+            for label, colour in zip(cagenet_engine.SEGMENT_LABELS, SEGMENT_COLOURS, strict=True)
+        ]
+        for obj, face_label in zip(merged.objects, per_face, strict=True):
+            scene_io.assign_face_labels(obj, face_label, materials)
+        self.clock.close()
+        report = self.report
+        report.objects = [o.name for o in merged.objects]
+        report.n_vertices = len(merged.vertices)
+        report.stage_seconds = self.clock.seconds
+        report.seconds = time.perf_counter() - self.start
+        return report
+
+
+def prepare_segment(meshes, settings, progress=None):
+    """Check the input and read the meshes in their rest pose (main thread); nothing is written.
+
+    Returns
+    -------
+    SegmentRun, ready for `compute`
+    """
     report = RunReport()
-    check_rest_pose(armature)
-    bones = scene_io.skinned_bones(armature, settings.deform_only)
-    if not bones:
-        kind = "deform bones (Bone properties > Deform)" if settings.deform_only else "bones"
-        raise CageSkinError(f"Armature '{armature.name}' has no {kind}: enable Deform on the bones to skin")
     check_writable(meshes)
     meshes = check_meshes(meshes, report)
-    clock = _StageClock(progress)
-    clock("loading engine", 0.0)
-    skin_weights = cagenet_engine.skin_weights  # the first call imports scipy, pymeshlab, numba
-    clock("reading meshes", 0.0)
-    merged = scene_io.merge_objects(meshes)
-    names, heads, tails, parents = scene_io.armature_skeleton(armature, bones)
-    skeleton = cagenet_engine.Skeleton(names, heads, tails, parents)
-    with engine_warnings(report):
-        weights = skin_weights(
-            merged.vertices,
-            merged.faces,
-            skeleton,
-            part_ids=merged.part_ids,
-            cage_faces=settings.cage_faces or None,
-            eps=settings.eps,
-            max_influences=settings.max_influences or None,
-            prune_threshold=settings.prune_threshold,
-            progress=clock,
-            checkpoint=settings.skin_checkpoint,
-        )
-    weights = np.asarray(weights, dtype=np.float32)
-    if weights.shape != (len(merged.vertices), len(names)) or not np.isfinite(weights).all():
-        raise RuntimeError(
-            f"the engine returned weights of shape {weights.shape} (expected "
-            f"{(len(merged.vertices), len(names))}) or non-finite values; nothing was written"
-        )
-    clock("writing vertex groups", 0.0)
-    plans = [
-        (obj, *object_weights_to_write(obj, names, weights[a:b], settings))
-        for obj, (a, b) in zip(merged.objects, merged.vertex_ranges, strict=True)
-    ]
-    for obj, group_names, group_weights in plans:
-        scene_io.write_group_weights(obj, group_names, group_weights)
-        scene_io.ensure_armature_modifier(obj, armature)
-        scene_io.parent_keep_transform(obj, armature)
-    clock.close()
-    report.objects = [o.name for o in merged.objects]
-    report.n_vertices = len(merged.vertices)
-    report.n_bones = len(names)
-    report.stage_seconds = clock.seconds
-    report.seconds = time.perf_counter() - start
-    return report
+    return SegmentRun(meshes, settings, report, progress)
 
 
 def segment(meshes, settings, progress=None):
     """Label every face of `meshes` with a body part: one coloured material per label and a face attribute.
 
+    Meshes moved by a posed armature are read in its rest pose.
+
     Returns
     -------
     RunReport
     """
-    import cagenet_engine
-
-    start = time.perf_counter()
-    report = RunReport()
-    check_writable(meshes)
-    meshes = check_meshes(meshes, report)
-    clock = _StageClock(progress)
-    clock("loading engine", 0.0)
-    segment_labels = cagenet_engine.segment
-    clock("reading meshes", 0.0)
-    merged = scene_io.merge_objects(meshes)
-    with engine_warnings(report):
-        _, info = segment_labels(
-            merged.vertices,
-            merged.faces,
-            part_ids=merged.part_ids,
-            cage_faces=settings.cage_faces or None,
-            progress=clock,
-            checkpoint=settings.seg_checkpoint,
-            return_info=True,
-        )
-    logits = np.asarray(info["vertex_logits"], dtype=np.float32)
-    n_labels = len(cagenet_engine.SEGMENT_LABELS)
-    if logits.shape != (len(merged.vertices), n_labels) or not np.isfinite(logits).all():
-        raise RuntimeError(
-            f"the engine returned vertex logits of shape {logits.shape} (expected "
-            f"{(len(merged.vertices), n_labels)}) or non-finite values; nothing was written"
-        )
-    clock("writing materials", 0.0)
-    per_face = [
-        scene_io.face_labels(obj, logits[a:b])
-        for obj, (a, b) in zip(merged.objects, merged.vertex_ranges, strict=True)
-    ]
-    materials = [
-        scene_io.segment_material(label, colour)
-        for label, colour in zip(cagenet_engine.SEGMENT_LABELS, SEGMENT_COLOURS, strict=True)
-    ]
-    for obj, face_label in zip(merged.objects, per_face, strict=True):
-        scene_io.assign_face_labels(obj, face_label, materials)
-    clock.close()
-    report.objects = [o.name for o in merged.objects]
-    report.n_vertices = len(merged.vertices)
-    report.stage_seconds = clock.seconds
-    report.seconds = time.perf_counter() - start
-    return report
+    run = prepare_segment(meshes, settings, progress)
+    run.compute(progress)
+    return run.write(progress)
 
 
 def show_cage(scene, meshes, settings):
-    """Build the cage of `meshes` and show it as a wireframe object.
+    """Build the cage of `meshes` (in the rest pose, as Skin reads them) and show it as a wireframe object.
 
     Returns
     -------
@@ -387,9 +655,10 @@ def show_cage(scene, meshes, settings):
     start = time.perf_counter()
     report = RunReport()
     meshes = check_meshes(meshes, report)
-    merged = scene_io.merge_objects(meshes)
+    with rest_position(posing_armatures(meshes)):
+        merged = scene_io.merge_objects(meshes)
     # the cage Skin would build: the same budget, so what is shown is what the network sees
-    cage_faces = settings.cage_faces or cagenet_engine.pipeline.trained_cage_faces(settings.skin_checkpoint)
+    cage_faces = settings.cage_faces or cagenet_engine.trained_cage_faces(settings.skin_checkpoint)
     cage = cagenet_engine.build_cage(
         merged.vertices, merged.faces, eps=settings.eps, target_faces=cage_faces, max_faces=2 * cage_faces
     )

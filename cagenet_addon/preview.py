@@ -1,8 +1,9 @@
 """Preview: a built-in test motion that swings each skinned bone in turn, so the user sees the weights work.
 
-Starting stores the armature's pose, action (and slot) and the scene's frame and frame range as JSON in a
-custom property of the armature (so a saved file can still be restored), clears the pose, assigns the
-test action and plays it. Stopping puts every one of those back and deletes the test action.
+Starting stores the armature's pose, action (and slot), Pose Position and the scene's frame and frame range
+as JSON in a custom property of the armature (so a saved file can still be restored), clears the pose,
+shows the armature in Pose Position (an armature left in Rest Position would not move), assigns the test
+action and plays it. Stopping puts every one of those back and deletes the test action.
 """
 
 import json
@@ -50,6 +51,7 @@ def _save_state(armature, scene):
         "frame_current": scene.frame_current,
         "frame_start": scene.frame_start,
         "frame_end": scene.frame_end,
+        "pose_position": armature.data.pose_position,
         "pose": {
             bone.name: {
                 "rotation_mode": bone.rotation_mode,
@@ -129,6 +131,7 @@ def start_preview(context, armature):
     scene = context.scene
     bones = scene_io.skinned_bones(armature, deform_only=True) or list(armature.data.bones)
     _save_state(armature, scene)
+    armature.data.pose_position = "POSE"
     for pose_bone in armature.pose.bones:
         pose_bone.matrix_basis.identity()
     _, last_frame = build_test_motion(armature, bones)
@@ -140,7 +143,7 @@ def start_preview(context, armature):
 
 
 def stop_preview(context, armature):
-    """Stop playback and restore the pose, action, slot, frame and frame range saved by start_preview."""
+    """Stop playback; put back the pose, action, slot, Pose Position, frame and range start_preview saved."""
     scene = context.scene
     if context.window is not None and context.screen.is_animation_playing:
         bpy.ops.screen.animation_cancel(restore_frame=False)
@@ -163,6 +166,7 @@ def stop_preview(context, armature):
         if saved is not None:
             pose_bone.rotation_mode = saved["rotation_mode"]
             pose_bone.matrix_basis = Matrix(np.array(saved["matrix_basis"]).reshape(4, 4).tolist())
+    armature.data.pose_position = state.get("pose_position", "POSE")  # absent in files saved before it
     scene.frame_start, scene.frame_end = state["frame_start"], state["frame_end"]
     scene.frame_set(state["frame_current"])
     del armature[STATE_PROPERTY]

@@ -53,8 +53,10 @@ class SkinSettings:
 
     cage_faces: int = 0
     eps: float = 0.01
-    max_influences: int = 4  # = cagenet_engine.pipeline.RIGGING_MAX_INFLUENCES (the engine loads lazily)
-    prune_threshold: float = 0.01  # = RIGGING_PRUNE_THRESHOLD
+    # cagenet_engine.RIGGING_MAX_INFLUENCES and RIGGING_PRUNE_THRESHOLD, written out because reading them
+    # imports the whole engine at registration; blender_tests/test_registration.py checks they agree.
+    max_influences: int = 4
+    prune_threshold: float = 0.01
     normalise: bool = True
     deform_only: bool = True
     keep_locked: bool = True
@@ -71,7 +73,7 @@ class CAGENET_PG_settings(bpy.types.PropertyGroup):
         description="Face budget of the cage the network runs on; 0 uses the budget the network was "
         "trained with (the shipped one: 3000; the paper uses 12000). The cage grows up to twice this "
         "when it does not enclose the mesh. Fewer faces: faster, coarser weights",
-        default=0,
+        default=SkinSettings.cage_faces,
         min=0,
         max=48000,
     )
@@ -79,7 +81,7 @@ class CAGENET_PG_settings(bpy.types.PropertyGroup):
         name="Cage Offset",
         description="Distance of the cage from the mesh, as a fraction of the character's largest "
         "dimension (the paper uses 0.01). It grows by itself until all parts are in one cage",
-        default=0.01,
+        default=SkinSettings.eps,
         min=0.001,
         max=0.1,
         precision=3,
@@ -87,7 +89,7 @@ class CAGENET_PG_settings(bpy.types.PropertyGroup):
     max_influences: IntProperty(
         name="Max Influences",
         description="Most bones that may move one vertex (4 for most game engines); 0 keeps every bone",
-        default=4,
+        default=SkinSettings.max_influences,
         min=0,
         max=32,
     )
@@ -95,7 +97,7 @@ class CAGENET_PG_settings(bpy.types.PropertyGroup):
         name="Prune Below",
         description="Weights smaller than this are removed and the rest renormalised (0.01 cleans the "
         "faint tails a network's softmax leaves on far bones); 0 keeps all non-zero weights",
-        default=0.01,
+        default=SkinSettings.prune_threshold,
         min=0.0,
         max=0.5,
         precision=4,
@@ -104,23 +106,23 @@ class CAGENET_PG_settings(bpy.types.PropertyGroup):
         name="Normalise",
         description="Make each vertex's bone weights sum to 1, counting locked groups (new weights fill "
         "what the locked groups leave)",
-        default=True,
+        default=SkinSettings.normalise,
     )
     deform_only: BoolProperty(
         name="Deform Bones Only",
         description="Skin only bones with Deform enabled (control and mechanism bones get no group)",
-        default=True,
+        default=SkinSettings.deform_only,
     )
     keep_locked: BoolProperty(
         name="Keep Locked Groups",
         description="Leave vertex groups whose weights are locked (lock icon) exactly as they are",
-        default=True,
+        default=SkinSettings.keep_locked,
     )
     write_mode: EnumProperty(
         name="Write",
         description="What happens to weights already in the bone vertex groups",
         items=WRITE_MODES,
-        default="REPLACE",
+        default=SkinSettings.write_mode,
     )
 
 
