@@ -1,10 +1,10 @@
-"""DistributedDataParallel as the training scripts use it, on two CPU processes with the gloo backend.
+"""DistributedDataParallel as the training uses it, on two CPU processes with the gloo backend.
 
-Two processes join a process group through `training.common.setup_distributed` (the environment torchrun
-sets), wrap SkinNet with `common.wrap_model`, draw their samples with `common.make_sampler` and take one
-step of the real skinning loss (`train_skin.step_loss_factory`). DDP must give every rank the gradient
-of the mean of the two samples' losses, which is what one process computes on both samples, and after
-one Adam step the same parameters on every rank and in the single process.
+Two processes join a process group through `training.device.setup_distributed` (the environment
+torchrun sets), wrap SkinNet with `device.wrap_model`, draw their samples with `device.make_sampler`
+and take one step of the real skinning loss (`training.tasks.skin.step_loss_factory`). DDP must give
+every rank the gradient of the mean of the two samples' losses, which is what one process computes on
+both samples, and after one Adam step the same parameters on every rank and in the single process.
 """
 
 import socket
@@ -21,10 +21,11 @@ from cagenet_engine import Skeleton  # noqa: E402
 from cagenet_engine.network import skin_features  # noqa: E402
 from cagenet_engine.operators import CageOperators  # noqa: E402
 from cagenet_engine.specification import default_architecture  # noqa: E402
-from training import common  # noqa: E402
+from training import device, loop  # noqa: E402
+from training.config import SkinConfig  # noqa: E402
 
 K = 16
-CONFIG = {"vertices_per_step": 0, "lp_weight": 0.1}
+CONFIG = SkinConfig(vertices_per_step=0, lp_weight=0.1)
 
 
 def _architecture():
@@ -78,10 +79,10 @@ def _samples():
 
 def _one_step(model, samples, indices):
     """Gradients (flat, after backward of the mean loss over `indices`) and parameters after one Adam step."""
-    from training.train_skin import step_loss_factory
+    from training.tasks.skin import step_loss_factory
 
     step_loss = step_loss_factory(CONFIG, torch.device("cpu"))
-    optimizer, _ = common.make_optimizer(model.parameters(), 1e-3, 50)
+    optimizer, _ = loop.make_optimizer(model.parameters(), 1e-3, 50)
     optimizer.zero_grad()
     rng = np.random.default_rng(0)
     loss = sum(step_loss(model, samples[i], rng)["loss"] for i in indices) / len(indices)
@@ -105,18 +106,18 @@ def _worker(rank, world_size, port, results):
     torch.set_num_threads(1)
     from training.model import SkinNet
 
-    context = common.setup_distributed("cpu")
+    context = device.setup_distributed("cpu")
     assert context.distributed and dist.get_backend() == "gloo"
-    common.seed_everything(rank + 100)  # different on purpose: DDP must broadcast rank 0's parameters
+    device.seed_everything(rank + 100)  # different on purpose: DDP must broadcast rank 0's parameters
     if rank == 0:
-        common.seed_everything(0)
-    model = common.wrap_model(SkinNet(_architecture(), k=K), context)
+        device.seed_everything(0)
+    model = device.wrap_model(SkinNet(_architecture(), k=K), context)
     samples = _samples()
-    indices = list(common.make_sampler(samples, context, seed=0))
+    indices = list(device.make_sampler(samples, context, seed=0))
     gradients, parameters = _one_step(model, samples, indices)
-    mean = common.all_reduce_mean({"value": float(rank)}, context)
+    mean = device.all_reduce_mean({"value": float(rank)}, context)
     results[rank] = {"indices": indices, "gradients": gradients, "parameters": parameters, "mean": mean}
-    common.teardown_distributed()
+    device.teardown_distributed()
 
 
 def _free_port():
@@ -136,7 +137,7 @@ def test_ddp_on_two_gloo_processes_matches_one_process_on_both_samples():
     assert sorted(results[0]["indices"] + results[1]["indices"]) == [0, 1]  # disjoint shares, all covered
     assert results[0]["mean"]["value"] == results[1]["mean"]["value"] == 0.5
 
-    common.seed_everything(0)
+    device.seed_everything(0)
     single = SkinNet(_architecture(), k=K)
     gradients, parameters = _one_step(single, _samples(), [0, 1])
     for rank in (0, 1):
@@ -148,9 +149,9 @@ def test_ddp_on_two_gloo_processes_matches_one_process_on_both_samples():
 def test_one_process_context_without_torchrun(monkeypatch):
     for name in ("WORLD_SIZE", "RANK", "LOCAL_RANK"):
         monkeypatch.delenv(name, raising=False)
-    context = common.setup_distributed("cpu")
+    context = device.setup_distributed("cpu")
     assert (context.rank, context.world_size, context.is_main, context.distributed) == (0, 1, True, False)
     model = torch.nn.Linear(2, 2)
-    assert common.wrap_model(model, context) is model
+    assert device.wrap_model(model, context) is model
     with pytest.raises(ValueError, match="device"):
-        common.choose_device("tpu")
+        device.choose_device("tpu")

@@ -17,7 +17,7 @@ torch = pytest.importorskip("torch")
 import wild_meshes  # noqa: E402
 
 from cagenet_engine import normalise_unit_box  # noqa: E402
-from training import common, losses, preprocess  # noqa: E402
+from training import config, dataset, device, loop, losses, preprocess, train  # noqa: E402
 from training.data.character import Character, save_character  # noqa: E402
 
 BONES = (  # name, head, tail, parent (heights for wild_meshes.humanoid's 1.8-unit figure)
@@ -95,13 +95,18 @@ def synthetic_character(seed: int) -> Character:
 
 
 def write_cache(folder, seeds=(0, 1, 2)):
-    """A character cache (npz + index.json) and a split file: the last seed is the validation character."""
+    """A character cache (npz + index.json) and a split file: the last seed is the validation character.
+
+    The first character has the split id of a training source ("anny/..."), the others are paths of
+    the shared character folder.
+    """
     folder.mkdir(parents=True, exist_ok=True)
     index = {}
     for seed in seeds:
         name = f"synthetic_{seed}-{seed:016d}-v1.npz"
         save_character(synthetic_character(seed), folder / name)
-        index[f"synthetic/{seed}.glb"] = {"status": "ok", "cache_file": name}
+        split_id = f"anny/synthetic_{seed}" if seed == seeds[0] else f"synthetic/{seed}.glb"
+        index[split_id] = {"status": "ok", "cache_file": name}
     (folder / "index.json").write_text(json.dumps(index))
     names = sorted(index)
     split = folder / "split.json"
@@ -212,7 +217,7 @@ def _one_step(weight_decay: float | None):
     if weight_decay is None:
         optimizer = torch.optim.Adam(model.parameters(), lr=1e-2)
     else:
-        optimizer, _ = common.make_optimizer(model.parameters(), 1e-2, 10, weight_decay=weight_decay)
+        optimizer, _ = loop.make_optimizer(model.parameters(), 1e-2, 10, weight_decay=weight_decay)
     (model(torch.tensor([[1.0, -2.0, 0.5]])) ** 2).sum().backward()
     optimizer.step()
     return model.weight.detach().clone(), model.bias.detach().clone()
@@ -230,39 +235,91 @@ def test_weight_decay_shrinks_weight_matrices_only_and_zero_is_plain_adam():
     assert not torch.equal(decayed_weight, adam_weight)
     assert torch.equal(decayed_bias, adam_bias)
     with pytest.raises(ValueError, match="weight decay"):
-        common.make_optimizer(torch.nn.Linear(3, 2).parameters(), 1e-2, 10, weight_decay=-1.0)
+        loop.make_optimizer(torch.nn.Linear(3, 2).parameters(), 1e-2, 10, weight_decay=-1.0)
 
 
 def test_resume_refuses_a_different_regularisation_and_reads_old_states_as_unregularised(tmp_path):
     model = torch.nn.Linear(3, 2)
-    optimizer, scheduler = common.make_optimizer(model.parameters(), 1e-2, 10)
+    optimizer, scheduler = loop.make_optimizer(model.parameters(), 1e-2, 10)
     old = {"lr": 1e-2, "epochs": 3}  # saved before weight_decay / label_smoothing existed
-    common.save_training_state(tmp_path / "old.pt", model, optimizer, scheduler, 1, old)
+    loop.save_training_state(tmp_path / "old.pt", model, optimizer, scheduler, 1, old)
     unregularised = dict(old, weight_decay=0.0, label_smoothing=0.0, width=0, train_seed=None)
-    assert common.load_training_state(tmp_path / "old.pt", model, optimizer, scheduler, unregularised)[0] == 1
+    assert loop.load_training_state(tmp_path / "old.pt", model, optimizer, scheduler, unregularised)[0] == 1
     for key, value in (("weight_decay", 0.05), ("label_smoothing", 0.1), ("width", 32), ("train_seed", 1)):
         with pytest.raises(ValueError, match=key):
-            common.load_training_state(tmp_path / "old.pt", model, config=dict(unregularised, **{key: value}))
+            loop.load_training_state(tmp_path / "old.pt", model, config=dict(unregularised, **{key: value}))
     decayed = dict(unregularised, weight_decay=0.05)
-    common.save_training_state(tmp_path / "new.pt", model, optimizer, scheduler, 2, decayed)
+    loop.save_training_state(tmp_path / "new.pt", model, optimizer, scheduler, 2, decayed)
     with pytest.raises(ValueError, match="weight_decay"):
-        common.load_training_state(tmp_path / "new.pt", model, config=unregularised)
-    assert common.load_training_state(tmp_path / "new.pt", model, config=dict(decayed, epochs=9))[0] == 2
+        loop.load_training_state(tmp_path / "new.pt", model, config=unregularised)
+    assert loop.load_training_state(tmp_path / "new.pt", model, config=dict(decayed, epochs=9))[0] == 2
+
+
+def test_config_fills_presets_derived_paths_and_keeps_explicit_values(tmp_path):
+    skin = config.parse(["skin"])
+    assert (skin.lr, skin.epochs, skin.lp_weight, skin.eps) == (3e-4, 12, 1.0, 0.01)  # the CPU preset
+    assert (
+        skin.work_dir == config.DEFAULT_WORK_DIR / "skin"
+        and skin.cache_dir == config.DEFAULT_WORK_DIR / "cache"
+    )
+    paper = config.parse(["skin", "--paper", "--lr", "2e-3", "--work-dir", str(tmp_path / "w"), "--resume"])
+    assert (paper.lr, paper.epochs, paper.vertices_per_step) == (2e-3, 200, 0)  # explicit lr wins
+    assert paper.resume == tmp_path / "w" / "last.pt" and paper.cache_dir == tmp_path / "cache"
+    seg = config.parse(["seg", "--no-cage", "--train-eps", "0.02", "0.03", "--train-seed", "3"])
+    assert seg.work_dir == config.DEFAULT_WORK_DIR / "seg_nocage" and seg.train_eps == (0.02, 0.03)
+    assert (seg.seed, seg.training_seed, seg.faces_per_step) == (0, 3, 2048)
+    saved = seg.as_dict()  # what the resume file and the checkpoint metadata hold
+    assert saved["task"] == "seg" and saved["train_eps"] == [0.02, 0.03]
+    assert json.loads(json.dumps(saved)) == saved
+    assert set(saved) - set(skin.as_dict()) == {
+        "train_eps",
+        "test_eps",
+        "weight_decay",
+        "label_smoothing",
+        "width",
+        "faces_per_step",
+    }
+    assert skin.weight_decay == 0.0 and "weight_decay" not in skin.as_dict()  # skinning: plain Adam
+    with pytest.raises(ValueError, match="--ship with --no-cage"):
+        config.parse(["skin", "--no-cage", "--ship"])
+    for option, value in (("--width", "-1"), ("--label-smoothing", "1.0"), ("--weight-decay", "-0.1")):
+        with pytest.raises(ValueError, match=option):
+            config.parse(["seg", option, value])
+    with pytest.raises(SystemExit):  # argparse: a task is required, options are per task
+        config.parse(["skin", "--width", "16"])
+
+
+def test_the_script_wrappers_run_the_shared_entry_point_and_report_bad_data_in_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    for script in ("train_skin.py", "train_seg.py"):
+        run = subprocess.run(
+            [
+                sys.executable,
+                str(config.REPO_ROOT / "training" / script),
+                "--data-dir",
+                str(tmp_path / "none"),
+            ],
+            capture_output=True,
+            text=True,
+        )
+        assert run.returncode == 1 and run.stderr.strip().startswith("error: --data-dir"), run.stderr
 
 
 def test_step_rows_keep_mirror_partners_and_all_rows_when_few():
     rng = np.random.default_rng(0)
     mirror = np.array([5, -1, 3, 2, 4, 0, -1, -1, 9, 8])
-    rows = common.step_rows(10, mirror, 4, rng)
+    rows = dataset.step_rows(10, mirror, 4, rng)
     for row in rows:
         if mirror[row] >= 0:
             assert mirror[row] in rows
-    np.testing.assert_array_equal(common.step_rows(10, mirror, 0, rng), np.arange(10))
-    np.testing.assert_array_equal(common.step_rows(10, mirror, 50, rng), np.arange(10))
+    np.testing.assert_array_equal(dataset.step_rows(10, mirror, 0, rng), np.arange(10))
+    np.testing.assert_array_equal(dataset.step_rows(10, mirror, 50, rng), np.arange(10))
 
 
 def test_loss_log_appends_widens_truncates_and_plots(tmp_path):
-    log = common.LossLog(tmp_path / "log.csv", tmp_path / "curves.png")
+    log = loop.LossLog(tmp_path / "log.csv", tmp_path / "curves.png")
     log.append({"epoch": 1, "train_loss": 1.0})  # no validation in epoch 1
     log.append({"epoch": 2, "train_loss": 0.5, "val_l1": 0.25})  # a new column widens the header
     log.append({"epoch": 3, "train_loss": 1 / 3})
@@ -288,10 +345,8 @@ def test_bad_options_and_missing_data_are_refused(tmp_path):
         preprocess.PreprocessOptions(task="pose")
     with pytest.raises(ValueError, match="eps_values"):
         preprocess.PreprocessOptions(task="skin", eps_values=(0.0,))
-    from training import train_skin
-
     with pytest.raises(ValueError, match="character cache"):
-        train_skin.main(["--data-dir", str(tmp_path / "nowhere"), "--work-dir", str(tmp_path / "w")])
+        train.main(["skin", "--data-dir", str(tmp_path / "nowhere"), "--work-dir", str(tmp_path / "w")])
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -331,7 +386,6 @@ def _final_parameters(work_dir):
 
 def test_skin_training_resumes_exactly_exports_and_numpy_reproduces_it(cache, tmp_path):
     from cagenet_engine.network import SkinNet as NumpySkinNet
-    from training import train_skin
 
     base = [
         *data_arguments(cache),
@@ -344,10 +398,10 @@ def test_skin_training_resumes_exactly_exports_and_numpy_reproduces_it(cache, tm
         *TINY,
     ]
     straight = tmp_path / "straight"
-    summary = train_skin.main([*base, "--work-dir", str(straight), "--epochs", "2"])
+    summary = train.main(["skin", *base, "--work-dir", str(straight), "--epochs", "2"])
     resumed = tmp_path / "resumed"
-    train_skin.main([*base, "--work-dir", str(resumed), "--epochs", "1"])
-    train_skin.main([*base, "--work-dir", str(resumed), "--epochs", "2", "--resume"])
+    train.main(["skin", *base, "--work-dir", str(resumed), "--epochs", "1"])
+    train.main(["skin", *base, "--work-dir", str(resumed), "--epochs", "2", "--resume"])
     a, epoch_a = _final_parameters(straight)
     b, epoch_b = _final_parameters(resumed)
     assert epoch_a == epoch_b == 2
@@ -361,7 +415,7 @@ def test_skin_training_resumes_exactly_exports_and_numpy_reproduces_it(cache, tm
     assert metadata["metrics"]["numpy_parity"]["max_abs_weight_difference"] < 1e-5
     assert metadata["training"]["hyper_parameters"]["lr"] == 3e-4  # the CPU preset (--paper: 1e-3)
     assert summary["metrics"]["validation"]["l1"] == metadata["metrics"]["validation"]["l1"]
-    rows = common.LossLog(straight / "log.csv", straight / "curves.png").rows()
+    rows = loop.LossLog(straight / "log.csv", straight / "curves.png").rows()
     assert [row["epoch"] for row in rows] == [1.0, 2.0] and (straight / "curves.png").is_file()
 
     # numpy inference of the exported file against the torch model on a fresh input
@@ -370,7 +424,7 @@ def test_skin_training_resumes_exactly_exports_and_numpy_reproduces_it(cache, tm
     model, _ = load_model(straight / "skin")
     model.eval()
     record = json.loads(str(np.load(sorted((cache["pre"] / "samples").glob("skin_*.npz"))[0])["record_json"]))
-    dataset = common.CageSampleDataset(
+    samples = dataset.CageSampleDataset(
         [[record]],
         seed=0,
         device=torch.device("cpu"),
@@ -378,7 +432,7 @@ def test_skin_training_resumes_exactly_exports_and_numpy_reproduces_it(cache, tm
         cache_dir=cache["pre"],
         operators_to_torch=lambda ops, device: TorchOperators.from_numpy(ops, device=device),
     )
-    sample = dataset[0]
+    sample = samples[0]
     with torch.no_grad():
         expected = model(
             sample["operators"], sample["tensors"]["vertex_features"], sample["tensors"]["pair_features"]
@@ -390,11 +444,10 @@ def test_skin_training_resumes_exactly_exports_and_numpy_reproduces_it(cache, tm
 
 
 def test_segmentation_training_runs_with_cage_offset_augmentation(cache, tmp_path):
-    from training import train_seg
-
     work = tmp_path / "seg"
-    train_seg.main(
+    train.main(
         [
+            "seg",
             *data_arguments(cache),
             "--work-dir",
             str(work),
@@ -426,7 +479,7 @@ def test_segmentation_training_runs_with_cage_offset_augmentation(cache, tmp_pat
     validation = metadata["metrics"]["validation"]
     assert list(validation["per_character"]) == metadata["training"]["data"]["validation_characters"]
     assert validation["accuracy"] == pytest.approx(np.mean(list(validation["per_character"].values())))
-    assert "val_per_character" not in common.LossLog(work / "log.csv", work / "curves.png").rows()[-1]
+    assert "val_per_character" not in loop.LossLog(work / "log.csv", work / "curves.png").rows()[-1]
     assert metadata["training"]["data"]["train_samples"] == 4  # 2 characters x 1 mesh x 2 offsets
     assert metadata["training"]["data"]["train_meshes"] == 2
     assert 0.0 <= metadata["metrics"]["validation"]["accuracy"] <= 1.0
@@ -437,19 +490,19 @@ def test_segmentation_training_runs_with_cage_offset_augmentation(cache, tmp_pat
 def test_steps_with_non_finite_gradients_are_skipped_and_counted(tmp_path):
     model = torch.nn.Linear(3, 1)
     before = [p.detach().clone() for p in model.parameters()]
-    optimizer, scheduler = common.make_optimizer(model.parameters(), 1e-2, 10)
-    context = common.setup_distributed("cpu")
+    optimizer, scheduler = loop.make_optimizer(model.parameters(), 1e-2, 10)
+    context = device.setup_distributed("cpu")
     data = [torch.ones(1, 3), torch.full((1, 3), float("nan"))]
 
     def step_loss(net, sample, rng):
         return {"loss": net(sample).sum()}
 
-    common.run_epochs(
+    loop.run_epochs(
         model=model,
         optimizer=optimizer,
         scheduler=scheduler,
         dataset=data,
-        sampler=common.make_sampler(data, context, seed=0),
+        sampler=device.make_sampler(data, context, seed=0),
         step_loss=step_loss,
         validate=None,
         context=context,
@@ -458,14 +511,14 @@ def test_steps_with_non_finite_gradients_are_skipped_and_counted(tmp_path):
         validate_every=1,
         work_dir=tmp_path,
         config={},
-        log=common.LossLog(tmp_path / "log.csv", tmp_path / "curves.png"),
+        log=loop.LossLog(tmp_path / "log.csv", tmp_path / "curves.png"),
         title="t",
         best={},
         best_key="l1",
         seed=0,
         clip_grad_norm=1.0,
     )
-    rows = common.LossLog(tmp_path / "log.csv", tmp_path / "curves.png").rows()
+    rows = loop.LossLog(tmp_path / "log.csv", tmp_path / "curves.png").rows()
     assert rows[0]["skipped_steps"] == 1.0
     after = list(model.parameters())
     assert all(torch.isfinite(p).all() for p in after)
@@ -477,7 +530,7 @@ def test_shipped_checkpoints_carry_their_training_record_and_load_without_torch(
     import sys
     from pathlib import Path
 
-    folder = Path(common.REPO_ROOT) / "cagenet_engine" / "checkpoints"
+    folder = Path(config.REPO_ROOT) / "cagenet_engine" / "checkpoints"
     for task, metric in (("skin", "l1"), ("seg", "accuracy")):
         assert (folder / f"{task}.npz").stat().st_size <= 20 * 2**20
         metadata = json.loads((folder / f"{task}.json").read_text())
@@ -520,15 +573,15 @@ def test_mesh_surface_drops_zero_area_faces_and_maps_left_out_vertices_to_the_ne
 
 def test_no_cage_baseline_trains_on_the_mesh_and_only_the_evaluation_takes_its_checkpoint(cache, tmp_path):
     from cagenet_engine import CheckpointError, skin_weights
-    from training import baselines, train_seg, train_skin
+    from training import baselines
     from training.data import augment
     from training.data.character import load_character
 
     base = [*data_arguments(cache), "--posed-variants", "1", "--epochs", "1", "--no-cage", *TINY]
     with pytest.raises(ValueError, match="--ship with --no-cage"):
-        train_skin.main([*base, "--work-dir", str(tmp_path / "refused"), "--ship"])
+        train.main(["skin", *base, "--work-dir", str(tmp_path / "refused"), "--ship"])
     work = tmp_path / "skin_nocage"
-    train_skin.main([*base, "--work-dir", str(work), "--vertices-per-step", "256"])
+    train.main(["skin", *base, "--work-dir", str(work), "--vertices-per-step", "256"])
     metadata = json.loads((work / "skin.json").read_text())
     assert metadata["training"]["hyper_parameters"]["no_cage"] is True
     assert metadata["metrics"]["numpy_parity"]["max_abs_weight_difference"] < 1e-5
@@ -555,7 +608,7 @@ def test_no_cage_baseline_trains_on_the_mesh_and_only_the_evaluation_takes_its_c
         baselines.diffusionnet_nocage_weights(mesh.vertices, mesh.faces, skeleton, tmp_path / "missing")
 
     seg_work = tmp_path / "seg_nocage"
-    train_seg.main([*base, "--work-dir", str(seg_work), "--faces-per-step", "512"])
+    train.main(["seg", *base, "--work-dir", str(seg_work), "--faces-per-step", "512"])
     seg_metadata = json.loads((seg_work / "seg.json").read_text())
     assert seg_metadata["training"]["data"]["train_samples"] == 4  # no cage offsets: one sample per mesh
     labels = baselines.diffusionnet_nocage_face_labels(mesh.vertices, mesh.faces, seg_work / "seg")
@@ -565,19 +618,17 @@ def test_no_cage_baseline_trains_on_the_mesh_and_only_the_evaluation_takes_its_c
 
 
 def test_the_gradient_clipping_option_reaches_the_optimisation_loop(cache, tmp_path, monkeypatch):
-    from training import train_skin
-
     seen = {}
-    real_run_epochs = common.run_epochs
+    real_run_epochs = loop.run_epochs
 
     def recording(**options):
         seen["clip_grad_norm"] = options.get("clip_grad_norm")
         return real_run_epochs(**options)
 
-    monkeypatch.setattr(common, "run_epochs", recording)
+    monkeypatch.setattr(loop, "run_epochs", recording)
     base = [*data_arguments(cache), "--eps", "0.02", "--posed-variants", "1"]
     base += ["--vertices-per-step", "256", "--epochs", "1", *TINY]
-    train_skin.main([*base, "--work-dir", str(tmp_path / "clipped"), "--clip-grad-norm", "0.5"])
+    train.main(["skin", *base, "--work-dir", str(tmp_path / "clipped"), "--clip-grad-norm", "0.5"])
     assert seen["clip_grad_norm"] == 0.5
 
 

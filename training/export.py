@@ -1,0 +1,145 @@
+"""The end of a run: the engine checkpoint of the best validation epoch and the record of how it was made.
+
+`export_run` writes ``<work-dir>/<task>.npz`` + ``.json`` (`training.model.export_checkpoint`) with
+metadata "training" (`training_record`: data, hyper-parameters, timings, hardware, curve) and
+"metrics" (the held-out validation metrics and the torch/numpy parity of the exported file), and with
+``ship`` copies it to cagenet_engine/checkpoints/.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from training.config import REPO_ROOT, TrainConfig
+from training.device import DistributedContext
+
+SHIPPED_DIR = REPO_ROOT / "cagenet_engine" / "checkpoints"
+
+
+def hardware_description(context: DistributedContext) -> dict:
+    """Where a run ran: host CPU, torch version, device(s) and process count, for checkpoint metadata."""
+    description = {
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "torch": torch.__version__,
+        "device": str(context.device),
+        "world_size": context.world_size,
+        "torch_threads": torch.get_num_threads(),
+    }
+    if context.device.type == "cuda":
+        description["gpu"] = torch.cuda.get_device_name(context.device)
+    return description
+
+
+def training_record(
+    *,
+    config: TrainConfig,
+    context: DistributedContext,
+    records: tuple[list[dict], list[dict], list[dict]],
+    n_train_meshes: int,
+    n_validation_meshes: int,
+    result: dict,
+    rows: list[dict],
+    preprocess_seconds: float,
+) -> dict:
+    """The checkpoint's metadata["training"]: how the exported network was trained.
+
+    Parameters
+    ----------
+    records : tuple
+        (training, validation, skipped) preprocess records of the run.
+    n_train_meshes, n_validation_meshes : int
+        Items of the training and validation datasets (a training mesh is one group of cage offsets).
+    result : dict
+        `training.loop.run_epochs`' summary.
+    rows : list of dict
+        The loss log's rows (per-epoch seconds and training loss).
+
+    Returns
+    -------
+    dict
+        ``epochs_done``, ``stopped_by_time``, ``task``, ``trained_at``, ``data`` (folders, characters,
+        sample and mesh counts, skipped characters, row subsampling, mean cage size),
+        ``hyper_parameters``, ``preprocess_seconds``, ``train_seconds``, ``best_epoch``, ``hardware``,
+        ``curve``.
+    """
+    train_records, val_records, skipped = records
+    return {
+        "epochs_done": result["epochs_done"],
+        "stopped_by_time": result["stopped_by_time"],
+        "task": config.task,
+        "trained_at": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+        "data": {
+            "data_dir": str(config.data_dir),
+            "split_file": str(config.split),
+            "train_characters": sorted({r["character"] for r in train_records}),
+            "validation_characters": sorted({r["character"] for r in val_records}),
+            "train_samples": len(train_records),
+            "train_meshes": n_train_meshes,
+            "validation_meshes": n_validation_meshes,
+            "skipped": skipped,
+            "train_rows_subsampled": sum(not r["all_rows"] for r in train_records),
+            "validation_rows_subsampled": sum(not r["all_rows"] for r in val_records),
+            "mean_cage_vertices": float(np.mean([r["cage_vertices"] for r in train_records])),
+        },
+        "hyper_parameters": {k: v for k, v in config.as_dict().items() if k not in ("resume", "ship")},
+        "preprocess_seconds": round(preprocess_seconds, 1),
+        "train_seconds": round(sum(row.get("seconds", 0.0) for row in rows), 1),
+        "best_epoch": result["best"]["epoch"],
+        "hardware": hardware_description(context),
+        "curve": {
+            "epoch": [int(row["epoch"]) for row in rows],
+            "train_loss": [round(row["train_loss"], 6) for row in rows],
+        },
+    }
+
+
+def export_run(
+    model: torch.nn.Module,
+    *,
+    config: TrainConfig,
+    training: dict,
+    validation: dict,
+    parity: Callable[[torch.nn.Module, Path], dict],
+) -> dict:
+    """Export `model` with its record, measure numpy parity on the written file, ship if asked.
+
+    Parameters
+    ----------
+    model : torch.nn.Module
+        The trained network (eval mode).
+    training : dict
+        `training_record`; it is returned with "metrics" added.
+    validation : dict
+        The best epoch's validation metrics.
+    parity : callable
+        ``parity(model, checkpoint path) -> dict`` comparing torch with the engine's numpy network.
+    """
+    from training.model import export_checkpoint
+
+    metadata = {
+        "training": training,
+        "metrics": {"validation": validation, "note": "held-out validation split, clean rest pose"},
+    }
+    checkpoint = config.work_dir / config.task
+    export_checkpoint(model, checkpoint, metadata)
+    metadata["metrics"]["numpy_parity"] = parity(model, checkpoint)
+    export_checkpoint(model, checkpoint, metadata)
+    summary = dict(training, metrics=metadata["metrics"])
+    print(json.dumps({"exported": str(checkpoint), "metrics": metadata["metrics"]}, default=str), flush=True)
+    if config.ship:
+        SHIPPED_DIR.mkdir(parents=True, exist_ok=True)
+        for suffix in (".npz", ".json"):
+            shutil.copyfile(checkpoint.with_suffix(suffix), SHIPPED_DIR / f"{config.task}{suffix}")
+        print(f"shipped to {SHIPPED_DIR}", flush=True)
+    return summary

@@ -1,0 +1,160 @@
+"""The segmentation task: SegNet (8 humanoid labels), its loss, its validation and its parity check.
+
+Data: the humanoid characters of the character cache (those `training.data.seglabels` labels). Input:
+HKS of the cage at 16 times log-spaced in [0.01, 1]. Cage-offset augmentation: each training mesh has
+cages at every `train_eps` offset (paper 0.005, 0.01, 0.015, 0.02) and one of them is drawn per mesh per
+epoch; validation uses `test_eps` (0.005). Each training character gives its rest pose plus
+`posed_variants` posed and wild-augmented copies.
+
+Loss: cross-entropy on faces (`training.losses.segmentation_loss`): cage logits mapped to mesh vertices
+with the rows of P, averaged over each face's three vertices. Meshes whose faces use more than
+`max_rows` vertices keep a fixed random subset of faces, and each step uses `faces_per_step` of them.
+The best epoch is the one of the lowest validation error (1 - face accuracy).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from training import preprocess
+from training.config import SegConfig
+from training.dataset import CageSampleDataset, mesh_logits, mesh_logits_numpy
+from training.losses import faces_from_vertex_logits, segmentation_loss
+
+BEST_KEY = "error"
+
+
+def preprocess_options(config: SegConfig):
+    """(training, validation) `training.preprocess.PreprocessOptions`: the training cage offsets (one
+    without a cage), validation at `test_eps` on the rest pose with up to `validation_rows` rows."""
+    options = preprocess.PreprocessOptions(
+        task="seg",
+        # without a cage there is no offset to augment: one sample per mesh variant
+        eps_values=(config.test_eps,) if config.no_cage else tuple(config.train_eps),
+        cage_faces=config.cage_faces,
+        max_cage_faces=config.max_cage_faces,
+        k=config.k,
+        max_rows=config.max_rows,
+        posed_variants=config.posed_variants,
+        seed=config.seed,
+        surface="mesh" if config.no_cage else "cage",
+    )
+    validation = dataclasses.replace(
+        options, eps_values=(config.test_eps,), posed_variants=0, max_rows=config.validation_rows
+    )
+    return options, validation
+
+
+def training_groups(records: list[dict]) -> list[list[dict]]:
+    """One group per mesh variant (character, variant): its samples at the cage offsets, in sorted order."""
+    groups = defaultdict(list)
+    for record in records:
+        groups[(record["character"], record["variant"])].append(record)
+    return [groups[key] for key in sorted(groups)]
+
+
+def build_model(config: SegConfig):
+    """A freshly initialised SegNet of trunk width `config.width` (`seg_architecture`)."""
+    from training.model import SegNet
+
+    return SegNet(seg_architecture(config.width), k=config.k)
+
+
+def seg_architecture(width: int) -> dict:
+    """SegNet's architecture dict: the default one, or with trunk width (and MLP hidden sizes) `width`."""
+    from cagenet_engine.specification import default_architecture
+
+    architecture = default_architecture("seg")
+    if width:
+        architecture["trunk"] = dict(architecture["trunk"], width=width, mlp_hidden=[width, width])
+    return architecture
+
+
+def _face_batch(face_rows: np.ndarray, chosen: np.ndarray):
+    """Rows used by the faces `chosen` and those faces re-indexed into them: (rows (s,), faces (f,3))."""
+    rows, inverse = np.unique(face_rows[chosen], return_inverse=True)
+    return rows.astype(np.int64), inverse.reshape(-1, 3).astype(np.int64)
+
+
+def step_loss_factory(config: SegConfig, device: torch.device):
+    """The per-sample training step: forward on the cage, P rows of the drawn faces, face cross-entropy."""
+    per_step = int(config.faces_per_step)
+    label_smoothing = float(config.label_smoothing)
+
+    def step_loss(model, sample, rng):
+        arrays, tensors = sample["arrays"], sample["tensors"]
+        n_faces = len(arrays["face_rows"])
+        chosen = (
+            np.arange(n_faces)
+            if per_step <= 0 or n_faces <= per_step
+            else np.sort(rng.choice(n_faces, size=per_step, replace=False))
+        )
+        rows, faces = _face_batch(arrays["face_rows"], chosen)
+        cage_logits = model(sample["operators"], tensors["hks"])
+        return segmentation_loss(
+            mesh_logits(sample, rows, cage_logits),
+            torch.as_tensor(faces, device=device),
+            tensors["face_labels"][torch.as_tensor(chosen, device=device)],
+            label_smoothing=label_smoothing,
+        )
+
+    return step_loss
+
+
+@torch.no_grad()
+def predict_faces(model, sample) -> np.ndarray:
+    """(m_s,) int64 predicted label of each stored face (eval mode)."""
+    model.eval()
+    logits = model(sample["operators"], sample["tensors"]["hks"])
+    vertex_logits = mesh_logits(sample, np.arange(len(sample["arrays"]["rows"])), logits)
+    faces = torch.as_tensor(sample["arrays"]["face_rows"], device=logits.device)
+    return faces_from_vertex_logits(vertex_logits, faces).argmax(dim=1).cpu().numpy()
+
+
+def validation_metrics(model, dataset: CageSampleDataset) -> dict:
+    """Face accuracy per validation mesh (eps 0.005 cages), averaged over meshes; error = 1 - accuracy.
+
+    ``per_character`` maps each validation mesh's character to its accuracy (kept in the checkpoint
+    metadata, not in log.csv).
+    """
+    per_character = {}
+    for index in range(len(dataset)):
+        sample = dataset[index]
+        predicted = predict_faces(model, sample)
+        per_character[sample["record"]["character"]] = float(
+            np.mean(predicted == sample["arrays"]["face_labels"])
+        )
+    accuracies = list(per_character.values())
+    accuracy = float(np.mean(accuracies))
+    return {
+        "accuracy": accuracy,
+        "error": 1.0 - accuracy,
+        "min_accuracy": float(np.min(accuracies)),
+        "per_character": per_character,
+    }
+
+
+def parity(model, checkpoint_path: Path, val_set: CageSampleDataset) -> dict:
+    """Max |torch - numpy| of the cage logits on the first validation mesh, and label agreement."""
+    from cagenet_engine.network import SegNet as NumpySegNet
+
+    sample = val_set[0]
+    model.eval()
+    with torch.no_grad():
+        torch_logits = model(sample["operators"], sample["tensors"]["hks"]).double().cpu().numpy()
+    numpy_logits = NumpySegNet.from_checkpoint(checkpoint_path)(
+        sample["cage_operators"], sample["arrays"]["hks"]
+    )
+    faces = sample["arrays"]["face_rows"]
+    torch_faces = mesh_logits_numpy(sample, torch_logits)[faces].mean(axis=1).argmax(axis=1)
+    numpy_faces = mesh_logits_numpy(sample, numpy_logits)[faces].mean(axis=1).argmax(axis=1)
+    return {
+        "character": sample["record"]["character"],
+        "max_abs_logit_difference": float(np.abs(torch_logits - numpy_logits).max()),
+        "face_label_agreement": float(np.mean(torch_faces == numpy_faces)),
+    }

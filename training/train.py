@@ -1,0 +1,118 @@
+"""Train a network on the character cache and export it: ``python -m training.train {skin,seg} [options]``.
+
+    python -m training.train skin                                # the default CPU run (docs/TRAINING.md)
+    python -m training.train seg --paper                         # the paper's configuration, for a GPU
+    torchrun --nproc_per_node=4 -m training.train skin --paper   # DistributedDataParallel over 4 GPUs
+    python -m training.train skin --resume                       # continue <work-dir>/last.pt
+    python -m training.train skin --help                         # every option of a task
+
+The steps, the same for both tasks: read the configuration (`training.config`), join DDP when launched
+under torchrun and seed (`training.device`), resolve the split in the character cache and preprocess
+its characters (`training.dataset`, `training.preprocess`), optimise (`training.loop`), export the best
+validation epoch with its record (`training.export`). What differs between the tasks (model, loss,
+validation, parity check) is in `training.tasks.skin` and `training.tasks.seg`.
+
+Data: the character cache built by `python -m training.data.build` (``--data-dir``, default
+$CAGENET_CHARACTER_CACHE or out/characters), split by `training/split.json`.
+
+Outputs in ``--work-dir``: ``log.csv`` + ``curves.png`` (loss per epoch, validation metrics), ``last.pt``
+(resume), ``best.pt``, ``<task>.npz`` + ``<task>.json`` (the engine checkpoint of the best validation
+epoch, with training data, sources, hyper-parameters, timings and the held-out metrics in its
+metadata). ``--ship`` copies the checkpoint to cagenet_engine/checkpoints/.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+if __package__ in (None, ""):  # `python training/train.py` from a fresh clone
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import torch  # noqa: E402
+
+from training import dataset, export, loop  # noqa: E402
+from training.config import TrainConfig, parse  # noqa: E402
+from training.device import seed_everything, setup_distributed, teardown_distributed  # noqa: E402
+from training.tasks import TASKS  # noqa: E402
+
+
+def run(config: TrainConfig) -> dict:
+    """Preprocess, train and export one task as `config` says.
+
+    Returns the checkpoint's metadata["training"] with "metrics" (on the main rank; the other ranks
+    return epochs_done and stopped_by_time), or with ``preprocess_only`` the sample counts.
+    """
+    task = TASKS[config.task]
+    context = setup_distributed(config.device)
+    seed_everything(config.training_seed)
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    split = dataset.load_split(config)
+    options, validation_options = task.preprocess_options(config)
+    started = time.time()
+    records = dataset.preprocess_split(split, options, validation_options, config, context)
+    preprocess_seconds = time.time() - started
+    train_records, val_records, skipped = records
+    if config.preprocess_only:
+        return {
+            "train_samples": len(train_records),
+            "validation_samples": len(val_records),
+            "skipped": skipped,
+        }
+
+    dataset_kwargs = dataset.dataset_options(config, context)
+    train_set = dataset.CageSampleDataset(task.training_groups(train_records), **dataset_kwargs)
+    val_set = dataset.CageSampleDataset([[r] for r in val_records], **dataset_kwargs)
+    model, result, log = loop.train(
+        model=task.build_model(config),
+        config=config,
+        context=context,
+        dataset=train_set,
+        step_loss=task.step_loss_factory(config, context.device),
+        validate=lambda m: task.validation_metrics(m, val_set),
+        best_key=task.BEST_KEY,
+        title=f"{config.task}: {len(train_set)} training meshes, {len(val_set)} validation meshes",
+    )
+    summary = {"epochs_done": result["epochs_done"], "stopped_by_time": result["stopped_by_time"]}
+    if context.is_main:
+        record = export.training_record(
+            config=config,
+            context=context,
+            records=records,
+            n_train_meshes=len(train_set),
+            n_validation_meshes=len(val_set),
+            result=result,
+            rows=log.rows(),
+            preprocess_seconds=preprocess_seconds,
+        )
+        summary = export.export_run(
+            model,
+            config=config,
+            training=record,
+            validation=result["best"]["metrics"],
+            parity=lambda m, path: task.parity(m, path, val_set),
+        )
+    teardown_distributed()
+    return summary
+
+
+def main(argv=None) -> dict:
+    """`run` of the configuration that ``[task, options...]`` (default sys.argv[1:]) describes."""
+    return run(parse(sys.argv[1:] if argv is None else argv))
+
+
+def cli(argv=None) -> None:
+    """The command line: bad options or data end with a one-line error, not a traceback; the exported
+    checkpoint's metrics are printed as JSON."""
+    try:
+        result = main(argv)
+    except ValueError as error:
+        sys.exit(f"error: {error}")
+    print(json.dumps(result.get("metrics", {}), indent=1, default=str))
+
+
+if __name__ == "__main__":
+    cli()
