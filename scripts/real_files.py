@@ -71,13 +71,15 @@ CHECKS = {
     "rows_sum_1": f"bone weights of every vertex sum to 1 within {ROW_SUM_TOLERANCE:g}",
     "max_4": f"at most {MAX_INFLUENCES} influences per vertex",
     "groups_are_bones": "every vertex group written names a bone of the armature",
-    "modifier": "exactly one Armature modifier, pointing at the armature",
+    "modifier": "exactly one Armature modifier points at the armature, and no other armature's modifier "
+    "deforms through the groups Skin wrote",
     "parent": "every mesh parented to the armature",
     "pose": f"every pose bone's matrix_basis unchanged (within {POSE_TOLERANCE:g})",
     "action": "the armature's action unchanged",
     "frame": "the scene frame unchanged",
     "pose_position": "the armature's Pose Position unchanged",
-    "transforms": "every mesh's world matrix unchanged",
+    "transforms": "every mesh's world matrix with the armature in Rest Position unchanged (a part "
+    "parented to a bone may move in the pose: the Armature modifier now moves it)",
     "shape_keys": "every mesh's shape keys unchanged",
     "undo": "one bpy.ops.ed.undo() removes every vertex group again and restores modifiers and parents",
     "redo": "bpy.ops.ed.redo() brings the weights back",
@@ -175,11 +177,12 @@ def _snapshot(armature_name, mesh_names):
         state["action"] = data.action.name if data is not None and data.action is not None else None
         state["pose_position"] = armature.data.pose_position
         state["pose"] = {b.name: np.array(b.matrix_basis) for b in armature.pose.bones}
+    rest_world = _rest_world_matrices(armature, mesh_names)
     for name in mesh_names:
         obj = bpy.data.objects[name]
         keys = obj.data.shape_keys
         state["meshes"][name] = {
-            "matrix_world": np.array(obj.matrix_world),
+            "matrix_world": rest_world[name],
             "shape_keys": [k.name for k in keys.key_blocks] if keys is not None else [],
             "modifiers": [
                 (m.type, m.object.name if getattr(m, "object", None) else None) for m in obj.modifiers
@@ -188,6 +191,26 @@ def _snapshot(armature_name, mesh_names):
             "groups": [g.name for g in obj.vertex_groups],
         }
     return state
+
+
+def _rest_world_matrices(armature, mesh_names):
+    """{mesh name: (4, 4) world matrix with the armature in Rest Position} (Pose Position is put back).
+
+    A part parented to a bone sits where the pose puts it; once skinned it sits at its rest placement
+    and the Armature modifier moves it. What must not change is where it is in the rest pose.
+    """
+    import bpy
+    import numpy as np
+
+    shown = armature.data.pose_position if armature is not None else None
+    if armature is not None:
+        armature.data.pose_position = "REST"
+        bpy.context.view_layer.update()
+    matrices = {name: np.array(bpy.data.objects[name].matrix_world) for name in mesh_names}
+    if armature is not None:
+        armature.data.pose_position = shown
+        bpy.context.view_layer.update()
+    return matrices
 
 
 def _mesh_weights(obj):
@@ -232,9 +255,22 @@ def _weight_checks(armature, meshes):
         if influences > MAX_INFLUENCES:
             worst["max_4"].append(f"{obj.name}: {influences} influences")
         modifiers = [m for m in obj.modifiers if m.type == "ARMATURE"]
-        if len(modifiers) != 1 or modifiers[0].object != armature:
+        ours = [m for m in modifiers if m.object == armature]
+        # another armature's modifier deforms through the groups named like its bones
+        written = {names[j] for j in bone_columns}
+        clashing = [
+            m.object.name
+            for m in modifiers
+            if m.object not in (None, armature)
+            and m.show_viewport
+            and written & set(m.object.data.bones.keys())
+        ]
+        if len(ours) != 1 or clashing:
             targets = [m.object.name if m.object else None for m in modifiers]
-            worst["modifier"].append(f"{obj.name}: Armature modifiers -> {targets}")
+            worst["modifier"].append(
+                f"{obj.name}: Armature modifiers -> {targets}"
+                + (f" ({clashing} also deform through the new groups)" if clashing else "")
+            )
         if obj.parent != armature:
             worst["parent"].append(f"{obj.name}: parent {obj.parent.name if obj.parent else None}")
     return {key: (not problems, "; ".join(problems[:3])) for key, problems in worst.items()}
