@@ -140,3 +140,15 @@ def test_table_counts_and_lists_every_file(tmp_path):
     rows = [line for line in text.splitlines() if line.startswith("| `")]
     assert [row.split("|")[1].strip() for row in rows] == ["`a.glb`", "`b.fbx`", "`c.b3d`"]
     assert "not importable by Blender" in rows[2] and "timed out after 300 s" in rows[1]
+    assert "- 1 files: timed out after … s (e.g. `b.fbx`)" in text  # failures grouped by cause
+
+
+def test_failures_group_by_cause_without_names():
+    def failed(path, armature):
+        return {"path": path, "result": "failed", "checks": {"cage_first": [True, ""]},
+                "message": f"Skin refused: Skin: Armature '{armature}' is posed (bones hips and 3 more): set "
+                "Pose Position to Rest Position"}
+
+    first, second = failed("a.glb", "Rig"), failed("b.fbx", "Armature")
+    assert real_files.failure_causes(first) == real_files.failure_causes(second)
+    assert real_files.failure_causes({**first, "result": "refused"}) == []

@@ -704,12 +704,48 @@ def write_table(records, not_importable, out, *, command, commit, started, finis
             f"| `{path}` | - | - | - | - | - | not importable by Blender | - | - | Blitz3D (.b3d): "
             "Blender has no importer for it |"
         )
+    by_cause = {}
+    for r in records:
+        for cause in failure_causes(r):
+            by_cause.setdefault(cause, []).append(r["path"])
+    if by_cause:
+        lines += ["", "## Failures by cause", "", "Names and counts in the messages are replaced by `…`.", ""]
+        for cause, paths in sorted(by_cause.items(), key=lambda item: (-len(item[1]), item[0])):
+            shown = ", ".join(f"`{p}`" for p in paths[:3]) + (
+                f" and {len(paths) - 3} more" if len(paths) > 3 else ""
+            )
+            lines.append(f"- {len(paths)} files: {_cell(cause)} (e.g. {shown})")
     notes = [(r["path"], r.get("notes")) for r in records if r.get("notes")]
     if notes:
         lines += ["", "## Notes per file", ""]
         lines += [f"- `{path}`: {'; '.join(n)}" for path, n in notes]
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     Path(out).write_text("\n".join(lines) + "\n")
+
+
+def failure_causes(record):
+    """The distinct causes of a failed record, with object names and counts left out (for grouping)."""
+    if record["result"] != "failed":
+        return []
+
+    def general(text):
+        text = re.sub(r"'[^']*'", "'…'", text)
+        text = re.sub(r"\([^()]*\)", "(…)", text)
+        text = re.sub(r"\[[^\[\]]*\]", "[…]", text)
+        return re.sub(r"\d+(\.\d+)?", "…", text)
+
+    causes = []
+    message = record.get("message") or ""
+    if message.startswith("Skin refused: "):
+        causes.append(general(message.split("; ")[0]))
+    for name, (ok, detail) in (record.get("checks") or {}).items():
+        if not ok:
+            causes.append(
+                f"{name}: {general(detail.split(': ', 1)[-1]) if ': ' in detail else general(detail)}"
+            )
+    if not causes:  # a crash, a timeout or an exception in a step
+        causes.append(general(message))
+    return list(dict.fromkeys(causes))
 
 
 def _bpy_version():
@@ -752,11 +788,29 @@ def main(argv=None):
         "running from an exported snapshot such as `git archive HEAD`)",
     )
     parser.add_argument("--no-segment", action="store_true", help="do not press Segment (quicker)")
+    parser.add_argument(
+        "--table-from",
+        metavar="JSONL",
+        help="write the table again from a run's records (JSONL and its .meta.json), running nothing",
+    )
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     parser.add_argument("--record", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.worker:
         return _worker_main(args)
+    if args.table_from:
+        records = [json.loads(line) for line in Path(args.table_from).read_text().splitlines() if line]
+        meta = json.loads(Path(args.table_from).with_suffix(".meta.json").read_text())
+        write_table(
+            records,
+            meta["not_importable"],
+            args.out,
+            command=meta["command"],
+            commit=meta["commit"],
+            started=meta["started"],
+            finished=meta["finished"],
+        )
+        return 0
     if args.jobs != 1:
         parser.error("--jobs: only 1 is supported (one Blender process at a time)")
     data = Path(args.data)
@@ -788,6 +842,15 @@ def main(argv=None):
                 flush=True,
             )
     finished = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M")
+    meta = {
+        "command": command.strip(),
+        "commit": commit,
+        "started": started,
+        "finished": finished,
+        "data": str(data),
+        "not_importable": not_importable,
+    }
+    jsonl.with_suffix(".meta.json").write_text(json.dumps(meta, indent=1) + "\n")
     write_table(
         records,
         not_importable,
