@@ -163,8 +163,7 @@ def test_real_mob_loads_and_poses_sensibly(relative_path):
         assert 0.7 < np.ptp(posed, axis=0).max() < 1.5
         stretch = np.abs(np.linalg.norm(np.subtract(*posed[edges.T]), axis=1) / rest - 1)
         assert np.median(stretch) < 0.02 and np.percentile(stretch, 95) < 0.5
-    labels = character_labels(character)
-    assert labels.humanoid or labels.reason
+    assert character_labels(character).vertex_labels.shape == (character.n_vertices,)
 
 
 @REAL
