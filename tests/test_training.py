@@ -307,6 +307,20 @@ def test_the_script_wrappers_run_the_shared_entry_point_and_report_bad_data_in_o
         assert run.returncode == 1 and run.stderr.strip().startswith("error: --data-dir"), run.stderr
 
 
+def test_training_sources_count_characters_by_split_id_prefix():
+    from training.export import source_of, training_sources
+
+    assert [source_of(i) for i in ("anny/a", "0ad/b/c.dae", "stk/k", "kaykit/Knight.glb", "anny.glb")] == [
+        "anny",
+        "0ad",
+        "stk",
+        "shared",
+        "shared",
+    ]
+    ids = {"a": "anny/a", "b": "quaternius/b.glb", "c": "stk/c", "d": "anny/d"}
+    assert training_sources(["a", "b", "c", "d"], ids) == {"anny": 2, "shared": 1, "stk": 1}
+
+
 def test_step_rows_keep_mirror_partners_and_all_rows_when_few():
     rng = np.random.default_rng(0)
     mirror = np.array([5, -1, 3, 2, 4, 0, -1, -1, 9, 8])
@@ -415,6 +429,10 @@ def test_skin_training_resumes_exactly_exports_and_numpy_reproduces_it(cache, tm
     assert metadata["metrics"]["numpy_parity"]["max_abs_weight_difference"] < 1e-5
     assert metadata["training"]["hyper_parameters"]["lr"] == 3e-4  # the CPU preset (--paper: 1e-3)
     assert summary["metrics"]["validation"]["l1"] == metadata["metrics"]["validation"]["l1"]
+    training = metadata["training"]
+    assert training["training_sources"] == {"anny": 1, "shared": 1}  # see write_cache
+    assert training["n_train_samples"] == training["data"]["train_samples"] == 4  # 2 x (rest + 1 posed)
+    assert training["epochs"] == training["epochs_done"] == 2 and training["train_seconds"] > 0
     rows = loop.LossLog(straight / "log.csv", straight / "curves.png").rows()
     assert [row["epoch"] for row in rows] == [1.0, 2.0] and (straight / "curves.png").is_file()
 

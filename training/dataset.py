@@ -165,11 +165,15 @@ class Split:
     ----------
     train, validation, test : list of Path
         Character ``.npz`` files of each subset, in split order.
+    ids : dict
+        {cache file stem (a preprocess record's "character"): split id (the character's path relative
+        to its source, e.g. "kaykit/Knight.glb" or "anny/..."), for every file above.
     """
 
     train: list[Path]
     validation: list[Path]
     test: list[Path]
+    ids: dict[str, str]
 
 
 def load_split(config: TrainConfig) -> Split:
@@ -181,6 +185,7 @@ def load_split(config: TrainConfig) -> Split:
     validation (smoke runs).
     """
     from training.data.split import cache_files
+    from training.data.split import load_split as read_split_file
 
     split_path, data_dir = config.split, config.data_dir
     if not data_dir.is_dir():
@@ -190,13 +195,20 @@ def load_split(config: TrainConfig) -> Split:
         )
     if not split_path.is_file():
         raise ValueError(f"--split {split_path} does not exist; pass the split file (training/split.json)")
+    names = read_split_file(split_path)
     resolved = {part: cache_files(data_dir, part, split_path) for part in ("train", "validation", "test")}
+    # cache_files keeps the split's order and refuses a missing character, so the lists pair up
+    ids = {
+        path.stem: name
+        for part, paths in resolved.items()
+        for name, path in zip(names[part], paths, strict=True)
+    }
     if config.limit:
         resolved["train"] = resolved["train"][: config.limit]
         resolved["validation"] = resolved["validation"][: config.limit]
     if not resolved["train"] or not resolved["validation"]:
         raise ValueError(f"{split_path} with {data_dir}: no training or validation characters")
-    return Split(**resolved)
+    return Split(**resolved, ids=ids)
 
 
 def preprocess_split(

@@ -1,7 +1,7 @@
 """The end of a run: the engine checkpoint of the best validation epoch and the record of how it was made.
 
 `export_run` writes ``<work-dir>/<task>.npz`` + ``.json`` (`training.model.export_checkpoint`) with
-metadata "training" (`training_record`: data, hyper-parameters, timings, hardware, curve) and
+metadata "training" (`training_record`: data, sources, hyper-parameters, timings, hardware, curve) and
 "metrics" (the held-out validation metrics and the torch/numpy parity of the exported file), and with
 ``ship`` copies it to cagenet_engine/checkpoints/.
 """
@@ -13,6 +13,7 @@ import os
 import platform
 import shutil
 import time
+from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 
@@ -20,9 +21,26 @@ import numpy as np
 import torch
 
 from training.config import REPO_ROOT, TrainConfig
+from training.dataset import Split
 from training.device import DistributedContext
 
 SHIPPED_DIR = REPO_ROOT / "cagenet_engine" / "checkpoints"
+# Id prefixes of the training sources beyond the shared character folder (training/data/sources/);
+# every other split id is a path in the shared folder.
+SOURCE_PREFIXES = ("anny", "0ad", "stk")
+SHARED_SOURCE = "shared"
+
+
+def source_of(split_id: str) -> str:
+    """The training source of a split id: its first "/"-separated part when that is one of
+    `SOURCE_PREFIXES`, else "shared" (a path in the shared character folder)."""
+    prefix = split_id.split("/", 1)[0]
+    return prefix if prefix in SOURCE_PREFIXES else SHARED_SOURCE
+
+
+def training_sources(characters, ids: dict[str, str]) -> dict[str, int]:
+    """{source: number of `characters`} (sorted by source), `ids` mapping a character to its split id."""
+    return dict(sorted(Counter(source_of(ids[character]) for character in characters).items()))
 
 
 def hardware_description(context: DistributedContext) -> dict:
@@ -45,6 +63,7 @@ def training_record(
     *,
     config: TrainConfig,
     context: DistributedContext,
+    split: Split,
     records: tuple[list[dict], list[dict], list[dict]],
     n_train_meshes: int,
     n_validation_meshes: int,
@@ -70,10 +89,12 @@ def training_record(
     dict
         ``epochs_done``, ``stopped_by_time``, ``task``, ``trained_at``, ``data`` (folders, characters,
         sample and mesh counts, skipped characters, row subsampling, mean cage size),
-        ``hyper_parameters``, ``preprocess_seconds``, ``train_seconds``, ``best_epoch``, ``hardware``,
-        ``curve``.
+        ``training_sources`` ({source: training characters}, `source_of`), ``n_train_samples``,
+        ``epochs`` (epochs trained, the same as ``epochs_done``), ``hyper_parameters``,
+        ``preprocess_seconds``, ``train_seconds``, ``best_epoch``, ``hardware``, ``curve``.
     """
     train_records, val_records, skipped = records
+    train_characters = sorted({r["character"] for r in train_records})
     return {
         "epochs_done": result["epochs_done"],
         "stopped_by_time": result["stopped_by_time"],
@@ -82,7 +103,7 @@ def training_record(
         "data": {
             "data_dir": str(config.data_dir),
             "split_file": str(config.split),
-            "train_characters": sorted({r["character"] for r in train_records}),
+            "train_characters": train_characters,
             "validation_characters": sorted({r["character"] for r in val_records}),
             "train_samples": len(train_records),
             "train_meshes": n_train_meshes,
@@ -92,6 +113,9 @@ def training_record(
             "validation_rows_subsampled": sum(not r["all_rows"] for r in val_records),
             "mean_cage_vertices": float(np.mean([r["cage_vertices"] for r in train_records])),
         },
+        "training_sources": training_sources(train_characters, split.ids),
+        "n_train_samples": len(train_records),
+        "epochs": result["epochs_done"],
         "hyper_parameters": {k: v for k, v in config.as_dict().items() if k not in ("resume", "ship")},
         "preprocess_seconds": round(preprocess_seconds, 1),
         "train_seconds": round(sum(row.get("seconds", 0.0) for row in rows), 1),

@@ -81,6 +81,7 @@ def run(config: TrainConfig) -> dict:
         record = export.training_record(
             config=config,
             context=context,
+            split=split,
             records=records,
             n_train_meshes=len(train_set),
             n_validation_meshes=len(val_set),
