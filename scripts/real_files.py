@@ -34,6 +34,7 @@ import json
 import os
 import platform
 import re
+import shlex
 import subprocess
 import sys
 import tempfile
@@ -93,6 +94,20 @@ CHECKS = {
 def data_dir():
     """The characters folder: $CAGENET_DATA, else /work/shared/data/characters (may not exist)."""
     return Path(os.environ.get(DATA_ENV) or DEFAULT_DATA_DIR)
+
+
+def interleave_sources(paths):
+    """`paths` taken in turn from each top-level source folder, so a stopped run still covers every source."""
+    by_source = {}
+    for path in paths:
+        by_source.setdefault(path.split("/", 1)[0], []).append(path)
+    queues = list(by_source.values())
+    ordered = []
+    while any(queues):
+        for queue in queues:
+            if queue:
+                ordered.append(queue.pop(0))
+    return ordered
 
 
 def list_files(root):
@@ -633,7 +648,18 @@ def _cell(value):
     return text.replace("|", "\\|").replace("\n", " ")
 
 
-def write_table(records, not_importable, out, *, command, commit, started, finished):
+def write_table(records, not_importable, out, *, command, commit, started, finished, n_files=None):
+    """Write the markdown table of `records` (rows sorted by path); `finished` None: a run stopped early.
+
+    n_files : int or None, files the run set out to check (a stopped run has fewer records)
+    """
+    records = sorted(records, key=lambda r: r["path"])
+    partial = ""
+    if finished is None or (n_files is not None and len(records) < n_files):
+        partial = (
+            f" **Partial run: stopped after {len(records)} of {n_files or '?'} files** (files are taken "
+            "in turn from each source folder, so every source is represented)."
+        )
     counts = {kind: sum(r["result"] == kind for r in records) for kind in ("pass", "refused", "failed")}
     humanoid = {True: "yes", False: "no", None: "-"}
     lines = [
@@ -650,10 +676,10 @@ def write_table(records, not_importable, out, *, command, commit, started, finis
         "",
         f"**Summary: {counts['pass']} passed, {counts['refused']} refused (acceptable), "
         f"{counts['failed']} failed, of {len(records)} files; {len(not_importable)} .b3d files not "
-        "importable by Blender.**",
+        "importable by Blender.**" + partial,
         "",
         f"- Command: `{command}`",
-        f"- Ran on main at `{commit}`, {started} to {finished} UTC",
+        f"- Ran on main at `{commit}`, {started} to {finished or 'stopped'} UTC",
         f"- Machine: {platform.node()}, {platform.machine()}, {os.cpu_count()} cores "
         f"(shared with other work), Python {platform.python_version()}, bpy {_bpy_version()}",
         "- Result: pass = every operator finished and every check held; refused = Skin cancelled for a",
@@ -809,6 +835,7 @@ def main(argv=None):
             commit=meta["commit"],
             started=meta["started"],
             finished=meta["finished"],
+            n_files=meta.get("n_files"),
         )
         return 0
     if args.jobs != 1:
@@ -821,13 +848,24 @@ def main(argv=None):
         pattern = re.compile(args.only)
         importable = [p for p in importable if args.only in p or pattern.search(p)]
         not_importable = [p for p in not_importable if args.only in p or pattern.search(p)]
+    importable = interleave_sources(importable)
     if args.limit:
         importable = importable[: args.limit]
-    command = "python scripts/real_files.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = "python scripts/real_files.py " + shlex.join(argv if argv is not None else sys.argv[1:])
     started = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M")
     commit = args.commit or _commit()
     jsonl = Path(args.jsonl)
     jsonl.parent.mkdir(parents=True, exist_ok=True)
+    meta = {
+        "command": command.strip(),
+        "commit": commit,
+        "started": started,
+        "finished": None,
+        "data": str(data),
+        "n_files": len(importable),
+        "not_importable": not_importable,
+    }
+    jsonl.with_suffix(".meta.json").write_text(json.dumps(meta, indent=1) + "\n")
     records = []
     with jsonl.open("w") as stream:
         for number, relative_path in enumerate(importable, 1):
@@ -842,14 +880,7 @@ def main(argv=None):
                 flush=True,
             )
     finished = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M")
-    meta = {
-        "command": command.strip(),
-        "commit": commit,
-        "started": started,
-        "finished": finished,
-        "data": str(data),
-        "not_importable": not_importable,
-    }
+    meta["finished"] = finished
     jsonl.with_suffix(".meta.json").write_text(json.dumps(meta, indent=1) + "\n")
     write_table(
         records,
@@ -859,6 +890,7 @@ def main(argv=None):
         commit=commit,
         started=started,
         finished=finished,
+        n_files=len(importable),
     )
     counts = {kind: sum(r["result"] == kind for r in records) for kind in ("pass", "refused", "failed")}
     print(
