@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from training.data.b3d import B3DFormatError, read_b3d
+from training.data.build import default_data_dir
 from training.data.character import load_character
 from training.data.seglabels import character_labels
 from training.data.sources import minetest
@@ -128,7 +129,7 @@ def test_build_is_resumable_and_refuses_unlicensed_files(tmp_path, monkeypatch):
     assert again == entries and "tiny.b3d: cached" in messages[-2]
 
 
-ROOT = minetest.DEFAULT_DATA_DIR
+ROOT = default_data_dir()
 REAL = pytest.mark.skipif(not (ROOT / minetest.PACK).is_dir(), reason=f"{ROOT / minetest.PACK} is not here")
 
 

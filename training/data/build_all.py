@@ -23,10 +23,11 @@ With `--split PATH` the split is written afterwards (`training.data.split`).
 import argparse
 import importlib
 import json
+import os
 import time
 from pathlib import Path
 
-from training.data.build import INDEX_NAME, build_cache, default_data_dir, load_index
+from training.data.build import DATA_ENV, INDEX_NAME, build_cache, default_data_dir, load_index
 
 # module name under training.data.sources, in build order (cheapest first)
 SOURCE_MODULES = ("minetest", "supertuxkart", "zero_ad", "anny")
@@ -50,7 +51,9 @@ def build_all(cache_dir, *, data_dir=None, downloads="out/sources", seed=0, limi
     cache_dir, downloads = Path(cache_dir), Path(downloads)
     cache_dir.mkdir(parents=True, exist_ok=True)
     downloads.mkdir(parents=True, exist_ok=True)
-    data_dir = Path(data_dir) if data_dir else default_data_dir()
+    if data_dir:
+        os.environ[DATA_ENV] = str(Path(data_dir).resolve())  # the Minetest source reads the same folder
+    data_dir = default_data_dir()
     wanted = set(only) if only else None
     if wanted is None or "shared" in wanted:
         if data_dir.is_dir():
@@ -62,6 +65,8 @@ def build_all(cache_dir, *, data_dir=None, downloads="out/sources", seed=0, limi
         source = importlib.import_module(f"training.data.sources.{module_name}")
         if wanted is not None and source.SOURCE not in wanted and module_name not in wanted:
             continue
+        if module_name == "minetest" and not data_dir.is_dir():
+            continue  # its files are in the shared folder, reported missing above
         started = time.perf_counter()
         log(f"source {source.SOURCE}: fetching")
         root = source.fetch(downloads, log)

@@ -28,7 +28,6 @@ a `Character`:
 Licences per file come from the mods' license.txt (CC0-1.0, MIT or WTFPL), in `FILES` with their authors.
 """
 
-import os
 import time
 from pathlib import Path, PurePosixPath
 
@@ -36,7 +35,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from training.data.b3d import read_b3d
-from training.data.build import summary
+from training.data.build import DATA_ENV, default_data_dir, summary
 from training.data.character import (
     Character,
     derive_tails,
@@ -58,7 +57,6 @@ GENERATED = False
 # Bumped whenever this module's output changes, so stale cache files are rebuilt.
 BUILDER_VERSION = 1
 FRAMES = 16
-DEFAULT_DATA_DIR = Path(os.environ.get("CAGENET_CHARACTER_DATA", "/work/shared/data/characters"))
 
 # path in the shared folder -> (SPDX licence, authors as the mod's license.txt credits the model)
 _CONVERTED = "converted to .b3d by sirrobzerrone"
@@ -93,11 +91,11 @@ Y_UP_TO_Z_UP = np.array([[1.0, 0, 0, 0], [0, 0, 1, 0], [0, 1, 0, 0], [0, 0, 0, 1
 def fetch(downloads, log=print):
     """The shared character folder (nothing to download: the .b3d files are in it). `downloads` is
     unused. Raises FileNotFoundError naming the folder when it lacks minetest_mobs/."""
-    root = DEFAULT_DATA_DIR
+    root = default_data_dir()
     if not (root / PACK).is_dir():
         raise FileNotFoundError(
-            f"{root / PACK} does not exist: point CAGENET_CHARACTER_DATA at the shared character folder "
-            "that holds minetest_mobs/"
+            f"{root / PACK} does not exist: point {DATA_ENV} at the shared character folder "
+            "that holds minetest_mobs/ (or pass --data to training.data.build_all)"
         )
     log(f"minetest: {len(find_files(root))} .b3d files in {root / PACK}")
     return root
