@@ -224,6 +224,31 @@ def test_a_posed_armature_is_skinned_in_its_rest_pose_and_left_as_it_was(checkpo
     np.testing.assert_allclose(evaluated_world_vertices(sword), rest_vertices["Sword"], atol=1e-5)
 
 
+def test_an_animated_gltf_character_as_blenders_importer_leaves_it_is_skinned(checkpoints, tmp_path):
+    bpy.data.objects.remove(bpy.data.objects["Cube"])
+    armature, _ = rigs.make_character()
+    rigs.pose_with_action(armature)
+    path = tmp_path / "hero.glb"
+    bpy.ops.export_scene.gltf(filepath=str(path), export_format="GLB")
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.import_scene.gltf(filepath=str(path))
+    armature = next(o for o in bpy.data.objects if o.type == "ARMATURE")
+    bone_shapes = {b.custom_shape for b in armature.pose.bones}  # the importer's Icosphere
+    meshes = [o for o in bpy.data.objects if o.type == "MESH" and o not in bone_shapes]
+    identity = np.eye(4)
+    posed = [b.name for b in armature.pose.bones if not np.allclose(np.array(b.matrix_basis), identity)]
+    assert bpy.data.objects["Sword"].parent_type == "BONE"
+    assert len(meshes) == 8 and posed  # the importer leaves the first frame of the animation on the bones
+    before = user_state(armature)
+    rigs.select([*meshes, armature], armature)
+    assert bpy.ops.object.cagenet_skin() == {"FINISHED"}
+    assert_same_user_state(user_state(armature), before)
+    bones = [b.name for b in armature.data.bones]  # the importer marks every bone Deform
+    for obj in meshes:
+        weights = scene_io.read_group_weights(obj, bones)
+        np.testing.assert_allclose(weights.sum(axis=1), 1.0, atol=1e-5, err_msg=obj.name)
+
+
 def test_segment_reads_a_posed_rig_in_its_rest_pose_and_leaves_it_posed(checkpoints):
     armature, meshes = rigs.make_character()
     at_rest = scene_io.merge_objects(meshes).vertices
