@@ -648,18 +648,19 @@ def _cell(value):
     return text.replace("|", "\\|").replace("\n", " ")
 
 
-def write_table(records, not_importable, out, *, command, commit, started, finished, n_files=None):
+def write_table(
+    records, not_importable, out, *, command, commit, started, finished, n_files=None, interleaved=True
+):
     """Write the markdown table of `records` (rows sorted by path); `finished` None: a run stopped early.
 
     n_files : int or None, files the run set out to check (a stopped run has fewer records)
+    interleaved : bool, the run took files in turn from each source folder (else in path order)
     """
     records = sorted(records, key=lambda r: r["path"])
     partial = ""
     if finished is None or (n_files is not None and len(records) < n_files):
-        partial = (
-            f" **Partial run: stopped after {len(records)} of {n_files or '?'} files** (files are taken "
-            "in turn from each source folder, so every source is represented)."
-        )
+        order = "in turn from each source folder" if interleaved else "in path order"
+        partial = f" **Partial run: stopped after {len(records)} of {n_files or '?'} files** (taken {order})."
     counts = {kind: sum(r["result"] == kind for r in records) for kind in ("pass", "refused", "failed")}
     humanoid = {True: "yes", False: "no", None: "-"}
     lines = [
@@ -836,6 +837,7 @@ def main(argv=None):
             started=meta["started"],
             finished=meta["finished"],
             n_files=meta.get("n_files"),
+            interleaved=meta.get("order", "interleaved") == "interleaved",
         )
         return 0
     if args.jobs != 1:
@@ -863,6 +865,7 @@ def main(argv=None):
         "finished": None,
         "data": str(data),
         "n_files": len(importable),
+        "order": "interleaved",
         "not_importable": not_importable,
     }
     jsonl.with_suffix(".meta.json").write_text(json.dumps(meta, indent=1) + "\n")
