@@ -357,6 +357,19 @@ def test_esc_cancels_a_running_skin_or_segment_and_leaves_the_scene_as_it_was(ch
     assert_same_user_state(user_state(armature), state)
 
 
+def test_a_run_blender_ends_itself_stops_and_writes_nothing(checkpoints):
+    armature, meshes = rigs.make_character()
+    before = skin_fingerprint(meshes)
+    prepared = core.prepare_skin(armature, meshes, settings_from_context(bpy.context))
+    reports = []
+    run = operators.ModalRun("Skin", prepared, str, lambda *report: reports.append(report))
+    run.start(bpy.context)
+    run.abandon(bpy.context)  # what the operator's cancel() does when a file is opened mid-run
+    run.worker.join(60)
+    assert isinstance(run.worker.error, core.Cancelled) and prepared.weights is None
+    assert skin_fingerprint(meshes) == before and reports == []
+
+
 def test_a_modal_skin_computes_on_a_worker_thread_and_writes_when_done(checkpoints):
     armature, meshes = posed_character()
     state = user_state(armature)

@@ -196,6 +196,7 @@ class ModalRun:
         self.title, self.prepared, self.summarise, self.report = title, prepared, summarise, report
         self.worker = EngineWorker(prepared.compute)
         self._timer = None
+        self._showing = False
 
     def start(self, context):
         """Start the worker and, with a window, a timer and the progress display."""
@@ -204,7 +205,13 @@ class ModalRun:
             window_manager = context.window_manager
             self._timer = window_manager.event_timer_add(TIMER_SECONDS, window=context.window)
             window_manager.progress_begin(0, 100)
+            self._showing = True
         self._show(context)
+
+    def abandon(self, context):
+        """Blender ends the run itself (a file is opened, the window closes): stop, write nothing."""
+        self.worker.cancel()
+        self._stop(context)
 
     def handle(self, context, event):
         """The modal step for one event.
@@ -241,7 +248,7 @@ class ModalRun:
         return {"FINISHED"}
 
     def _show(self, context):
-        if context.window is None:
+        if not self._showing:
             return
         fraction = min(max(self.worker.fraction, 0.0), 1.0)
         context.window_manager.progress_update(int(100 * fraction))
@@ -251,15 +258,15 @@ class ModalRun:
             )
 
     def _stop(self, context):
-        if context.window is None:
-            return
         window_manager = context.window_manager
         if self._timer is not None:
             window_manager.event_timer_remove(self._timer)
             self._timer = None
-        window_manager.progress_end()
-        if context.workspace is not None:
-            context.workspace.status_text_set(None)
+        if self._showing:
+            self._showing = False
+            window_manager.progress_end()
+            if context.workspace is not None:
+                context.workspace.status_text_set(None)
 
 
 class EngineOperator:
@@ -299,6 +306,9 @@ class EngineOperator:
 
     def modal(self, context, event):
         return self._run.handle(context, event)
+
+    def cancel(self, context):
+        self._run.abandon(context)
 
 
 class CAGENET_OT_skin(EngineOperator, bpy.types.Operator):
