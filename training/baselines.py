@@ -457,8 +457,8 @@ def _nocage_network(checkpoint, kinds):
         network = load_network(checkpoint)
     except (CheckpointError, OSError) as error:
         raise ValueError(
-            f"no-cage checkpoint {checkpoint}: {error}; train it with training/train_skin.py --no-cage "
-            "(or train_seg.py --no-cage) and pass <work-dir>/skin or <work-dir>/seg"
+            f"no-cage checkpoint {checkpoint}: {error}; train it with python -m training.train skin "
+            "--no-cage (or seg --no-cage) and pass <work-dir>/skin or <work-dir>/seg"
         ) from error
     if network.kind not in kinds or not trained_option(network.metadata, "no_cage", False):
         raise ValueError(
@@ -508,7 +508,7 @@ def mesh_surface(vertices, faces):
 def diffusionnet_nocage_weights(vertices, faces, skeleton, checkpoint):
     """Skinning weights of the paper's baseline: DiffusionNet run on the mesh itself, without a cage.
 
-    The network (`training/train_skin.py --no-cage`) is the skeleton-agnostic SkinNet with the engine's
+    The network (`python -m training.train skin --no-cage`) is the skeleton-agnostic SkinNet with the engine's
     own features (HKS, volumetric bone distance, bone-relative pair features), all computed on the given
     mesh: its Laplacian, its eigenbasis and its voxelised interior (`mesh_surface`: vertices no face uses
     take the output of the nearest used vertex). On a soup every triangle is its own
@@ -553,7 +553,7 @@ def diffusionnet_nocage_weights(vertices, faces, skeleton, checkpoint):
 
 
 def diffusionnet_nocage_face_labels(vertices, faces, checkpoint):
-    """(m,) int64 face labels of the no-cage segmentation baseline (`train_seg.py --no-cage`).
+    """(m,) int64 face labels of the no-cage segmentation baseline (`python -m training.train seg --no-cage`).
 
     HKS of the mesh's own eigenpairs, SegNet on the mesh vertices, face logits = mean of its corners'.
     Raises ValueError (bad mesh or checkpoint) or the operators' error on a mesh they cannot handle.

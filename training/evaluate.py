@@ -19,9 +19,9 @@ softmax weights); "ours_addon" (the same with the add-on's default clean-up: at 
 weights below 0.01 dropped, `RIGGING_MAX_INFLUENCES` / `RIGGING_PRUNE_THRESHOLD`); "bone_heat" (Blender's
 Automatic Weights on the mesh as given); "bone_heat_merged" (Merge by Distance at Blender's default 1e-4
 first, what a user tries next); "nearest_bone"; "nocage" (the paper's baseline: DiffusionNet trained and run
-on the mesh itself, no cage: `train_skin.py --no-cage`, `training.baselines.diffusionnet_nocage_weights`);
-"bbw" (libigl, where TetGen can mesh the interior). Every method gets the deform bones only (the bones that
-carry ground-truth weight).
+on the mesh itself, no cage: `python -m training.train skin --no-cage`,
+`training.baselines.diffusionnet_nocage_weights`); "bbw" (libigl, where TetGen can mesh the interior).
+Every method gets the deform bones only (the bones that carry ground-truth weight).
 
 Metrics per row (one character, one variant, one method), in unit-box units (the cache stores unit-box
 coordinates): RigNet's L1, precision, recall and F1 of influential bones (> 1e-4)
@@ -33,8 +33,8 @@ unweighted vertices have L1 1 against their ground truth, and, as Blender's Arma
 at their rest position in the LBS frames.
 
 Segmentation (skipped with `--no-seg`): face accuracy of `cagenet_engine.segment` ("ours") and of the
-no-cage DiffusionNet ("nocage", `train_seg.py --no-cage`) on the humanoid test characters, clean, souped,
-and souped with half the faces flipped (the paper's "souped" set); faces are
+no-cage DiffusionNet ("nocage", `python -m training.train seg --no-cage`) on the humanoid test characters,
+clean, souped, and souped with half the faces flipped (the paper's "souped" set); faces are
 labelled by CageNet's rule (mean of the three vertices' logits), ground-truth faces by the label two or
 three of their corners share.
 
@@ -66,7 +66,8 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CACHE = Path(os.environ.get("CAGENET_CHARACTER_CACHE", REPO_ROOT / "out" / "characters"))
 DEFAULT_SPLIT = REPO_ROOT / "training" / "split.json"
 DEFAULT_OUT = REPO_ROOT / "out" / "evaluation"
-# the no-cage baselines' checkpoints (train_*.py --no-cage, copied here from out/training/*_nocage/)
+# the no-cage baselines' checkpoints (python -m training.train {skin,seg} --no-cage, copied here from
+# out/training/*_nocage/)
 DEFAULT_NOCAGE_SKIN = baselines.NOCAGE_CHECKPOINT_DIR / "nocage_skin"
 DEFAULT_NOCAGE_SEG = baselines.NOCAGE_CHECKPOINT_DIR / "nocage_seg"
 

@@ -115,7 +115,9 @@ def run_skin_method(method, mesh, skeleton, options):
     if method == "nocage":
         checkpoint = Path(str(options["nocage_skin_checkpoint"]))
         if not has_checkpoint(checkpoint):
-            raise MethodUnavailable(f"no no-cage checkpoint at {checkpoint}.npz (train_skin.py --no-cage)")
+            raise MethodUnavailable(
+                f"no no-cage checkpoint at {checkpoint}.npz (python -m training.train skin --no-cage)"
+            )
         return baselines.diffusionnet_nocage_weights(mesh.vertices, mesh.faces, skeleton, checkpoint)
     if method in ("ours", "ours_addon"):
         from cagenet_engine import CheckpointError, skin_weights
@@ -247,7 +249,8 @@ def evaluate_segmentation(characters, split, args):
     methods = list(args.seg_methods)
     nocage_checkpoint = Path(str(args.nocage_seg_checkpoint))
     if "nocage" in methods and not has_checkpoint(nocage_checkpoint):
-        print(f"segmentation (nocage): not run (no {nocage_checkpoint}.npz; train_seg.py --no-cage)")
+        train = "python -m training.train seg --no-cage"
+        print(f"segmentation (nocage): not run (no {nocage_checkpoint}.npz; {train})")
         methods.remove("nocage")
     for relative_path, cache_file in characters:
         if relative_path not in humanoids:
