@@ -696,6 +696,13 @@ def write_table(
         "  before Skin (`bpy.ops.ed.undo_push`), calls each operator with `('EXEC_DEFAULT', True)` so it",
         "  pushes its own step as a button press does (only with 'UNDO' in its bl_options), and checks",
         "  that one `bpy.ops.ed.undo()` undoes Skin.",
+        "- Humanoid: the scene is saved, read by `training.data.loader.read_scene` (artist weights, rest",
+        "  pose) for `character_labels`, and reopened, so the buttons meet the scene as imported.",
+        "- Acceptable refusals (anything else fails): "
+        + "; ".join(f"'{pattern}': {why}" for pattern, why in ACCEPTABLE_REFUSALS)
+        + ".",
+        "- Not covered: the quality of the weights and labels (only their form is checked; see",
+        "  docs/RESULTS.md for accuracy), and Esc (in background mode the operators run synchronously).",
         "",
         "Checks:",
         "",
