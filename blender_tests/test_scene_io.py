@@ -50,6 +50,24 @@ def test_armature_skeleton_world_space_with_skipped_control_bone():
     assert len(scene_io.skinned_bones(armature, deform_only=False)) == len(rigs.CHARACTER_BONES)
 
 
+def test_armature_skeleton_is_the_rest_pose_through_the_object_transform_whatever_the_pose():
+    import math
+
+    armature = rigs.make_armature(location=(1.0, 2.0, 3.0))
+    armature.rotation_euler = (0.0, 0.0, math.pi / 2)
+    armature.scale = (2.0, 2.0, 2.0)
+    spine = armature.pose.bones["spine"]  # the arms hang from the spine: posing it would move them
+    spine.rotation_mode = "XYZ"
+    spine.rotation_euler = (0.7, 0.0, 0.3)
+    bpy.context.view_layer.update()
+    assert armature.data.pose_position == "POSE"
+    names, heads, tails, _ = scene_io.armature_skeleton(armature, list(armature.data.bones))
+    arm = names.index("upper_arm.L")
+    # rest head (0.22, 0, 1.5) scaled by 2, turned 90 degrees about z ((x, y) -> (-y, x)), moved by (1, 2, 3)
+    np.testing.assert_allclose(heads[arm], (1.0, 2.44, 6.0), atol=1e-6)
+    np.testing.assert_allclose(tails[arm], (1.0, 3.1, 6.0), atol=1e-6)
+
+
 def test_write_group_weights_round_trips_and_skips_zeros():
     _, meshes = rigs.make_character()
     obj = bpy.data.objects["Arm.L"]

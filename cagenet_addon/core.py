@@ -515,7 +515,7 @@ def skin(armature, meshes, settings, progress=None):
     """Skin `meshes` to `armature`: vertex groups, Armature modifier and parent on every mesh.
 
     The rest pose is used whatever the armature shows; its pose, action, frame and Pose Position are left
-    as they were. Bones lying outside the mesh (pole targets, say) get empty groups and one warning.
+    as they were. Bones lying outside the mesh (pole targets, say) get no weight and one warning.
 
     Parameters
     ----------
