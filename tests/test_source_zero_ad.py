@@ -121,15 +121,29 @@ def _art_folder(tmp_path):
     cube.blend_bones[:] = pmd.NO_BONE
     cube.prop_points = []
     (art / "meshes" / "props" / "cube.dae.cached.pmd").write_bytes(pmd.write_pmd(cube))
-    (art / "actors" / "units").mkdir(parents=True)
+    cape = _tiny_model()  # skinned on the body's skeleton: keeps its weights
+    cape.positions = cape.positions + np.float32([0, 0, -0.5])
+    cape.blend_bones[:, 0], cape.blend_weights[:, :2] = 1, [0.5, 0.5]
+    (art / "meshes" / "props" / "cape.dae.cached.pmd").write_bytes(pmd.write_pmd(cape))
     (art / "actors" / "props").mkdir(parents=True)
+    (art / "actors" / "props" / "cape.xml").write_text(
+        '<actor version="1"><group><variant><mesh>props/cape.dae</mesh></variant></group></actor>')
+    (art / "actors" / "units").mkdir(parents=True)
     (art / "variants").mkdir(parents=True)
     (art / "actors" / "props" / "helmet.xml").write_text(
         '<actor version="1"><group><variant><mesh>props/cube.dae</mesh></variant></group></actor>')
-    (art / "variants" / "plain.xml").write_text('<variant frequency="1" name="plain"/>')
+    (art / "variants" / "plain.xml").write_text(
+        '<variant frequency="1" name="plain"><animations>'
+        '<animation file="tiny/walk.dae" name="Walk"/></animations></variant>')
+    model = _tiny_model()
+    translations = np.stack([model.rest_translations, model.rest_translations + np.float32([1, 0, 0])])
+    walk = pmd.Animation("walk", 40.0, translations, np.stack([model.rest_rotations] * 2))
+    (art / "animation" / "tiny").mkdir(parents=True)
+    (art / "animation" / "tiny" / "walk.dae.cached.psa").write_bytes(pmd.write_psa(walk))
     (art / "actors" / "units" / "soldier.xml").write_text(
         '<actor version="1"><group><variant><mesh>skeletal/tiny_body.dae</mesh><props>'
         '<prop actor="props/helmet.xml" attachpoint="helmet"/>'
+        '<prop actor="props/cape.xml" attachpoint="root"/>'
         '<prop actor="props/helmet.xml" attachpoint="nowhere"/></props></variant></group>'
         '<group><variant file="plain.xml"/><variant name="never" frequency="0">'
         '<props><prop actor="" attachpoint="helmet"/></props></variant></group></actor>')
@@ -142,10 +156,11 @@ def test_prop_is_weighted_one_on_its_prop_point_bone(tmp_path):
     assert [identifier for identifier, _, _ in chosen] == ["0ad/units/soldier"]
     _, unit, skeleton = chosen[0]
     character = zero_ad.build_character(unit, models, skeleton, relative_path="art/actors/units/soldier.xml")
-    assert character.part_names == ["body:skeletal/tiny_body", "helmet:props/cube"]
-    helmet = character.part_ids == 1
-    assert helmet.sum() == 8 and character.part_rigid_bone.tolist() == [-1, 2]
+    assert character.part_names == ["body:skeletal/tiny_body", "helmet:props/cube", "root:props/cape"]
+    helmet, cape = character.part_ids == 1, character.part_ids == 2
+    assert helmet.sum() == 8 and character.part_rigid_bone.tolist() == [-1, 2, -1]
     np.testing.assert_allclose(character.weights[helmet, 2], 1.0)
+    np.testing.assert_allclose(character.weights[cape][:, 1], 1.0)  # 0.5 + 0.5 on bone 1
     np.testing.assert_allclose(character.weights.sum(axis=1), 1.0, atol=1e-6)
     assert any("no prop point 'nowhere'" in note for note in character.meta["notes"])
     # the helmet cube (centre (0, 0.3, 0)) hangs at head rest (90 degrees about z) * (0, 0.1, 0)
@@ -158,6 +173,11 @@ def test_prop_is_weighted_one_on_its_prop_point_bone(tmp_path):
     assert np.ptp(character.vertices[:, 2]) == pytest.approx(1.0)
     assert character.bone_names[4] == "leg_L" and character.parents.tolist() == [-1, 0, 1, 2, 0, -1]
     assert character.carries_weight.tolist() == [True, True, True, False, False, False]
+    # frame 0 of the walk is the rest pose, frame 1 moves every bone by +1 along the file's x
+    assert character.action_names == ["tiny/walk"] and character.pose_frame.tolist() == [0.0, 1.0]
+    np.testing.assert_allclose(character.posed_vertices(0), character.vertices, atol=1e-9)
+    shift = character.posed_vertices(1) - character.vertices
+    np.testing.assert_allclose(shift, np.tile([cache[0, 0], 0, 0], (len(shift), 1)), atol=1e-9)
     entries = zero_ad.build(root, tmp_path / "cache", seed=0, limit=None, log=lambda message: None)
     assert entries[0]["status"] == "ok" and entries[0]["family"] == "0ad/skeletal/tiny_body"
     assert (tmp_path / "cache" / entries[0]["cache_file"]).is_file()

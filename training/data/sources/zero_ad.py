@@ -19,8 +19,10 @@ variants have no frequency takes its first), a variant's `file` is applied befor
 later groups override the mesh and the prop of an attach point (an empty actor removes it). A rigid
 prop gets weight 1 on the bone of its prop point (a nested prop on the bone its parent prop hangs
 from; a prop on the model's "root" point, which hangs from no bone, on the skeleton's root bone).
-A skinned prop with the body's skeleton (capes, horse armour) keeps its own painted weights. A prop
-with another skeleton (a rider on a horse) is left out: its rest pose stands, the game poses it.
+A skinned prop with the body's skeleton (capes, horse armour) keeps its own painted weights; a prop
+mesh skinned on bones of its own (a bow and its string, a sling, a shield apron) is rigid at its
+rest shape. A body mesh (under skeletal/) on another skeleton, a rider on a horse, is left out:
+its rest pose stands upright through the horse, the game poses it.
 
 Characters: id `0ad/<actor path without .xml>` (`@k` appended for the k-th further draw of its
 variants), family `0ad/<body mesh>`. Each actor is drawn `DRAWS` times; draws that assemble to the
@@ -28,10 +30,13 @@ same (body, props) unit are built once; at most `PER_FAMILY` distinct units per 
 draws before further ones, in a seeded order. Only actors whose body is a skinned mesh under
 `art/meshes/skeletal/` on a creature skeleton are characters (not carts, markers, shoals).
 
-Axes: 0 A.D. is y-up with units facing +z and their left at +x; the cache is Blender's z-up facing
--y: (x, y, z) -> (x, -z, y), a rotation. Pose matrices: up to `ACTIONS` of the unit's animations
-(walk, run, attack, idle first), `FRAMES_PER_ACTION` frames each, skinning matrix
-animated * rest^-1 of each bone, in the unit box.
+Axes: 0 A.D.'s model space is y-up and left-handed: measured on the files, toes point to -z, bones
+named _L sit at +x, and triangles wind outward only once y and z are swapped back. The cache is
+Blender's right-handed z-up facing -y: (x, y, z) -> (x, z, y), a reflection (each body's signed
+volume is checked; a negative one flips its triangles, with a note).
+
+Pose matrices: up to `ACTIONS` of the unit's animations (walk, run, attack, idle first),
+`FRAMES_PER_ACTION` frames each, skinning matrix animated * rest^-1 of each bone, in the unit box.
 """
 
 import argparse
@@ -75,7 +80,7 @@ ATTRIBUTION = (
 )
 SOURCE_FOLDER = "0ad"
 # Bumped whenever what `build` writes changes, so stale cache files are rebuilt.
-BUILD_VERSION = 1
+BUILD_VERSION = 4
 PER_FAMILY = 16
 DRAWS = 4
 ACTIONS = 3
@@ -102,8 +107,8 @@ _MACHINE_SKELETONS = frozenset({
 })
 # Flocks and shoals: several animals on one armature, not one character.
 _GROUP_SKELETONS = frozenset({"fish_shoal.xml"})
-# (x, y, z) y-up facing +z -> (x, -z, y) z-up facing -y
-_AXES = np.array([[1.0, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1]])
+# (x, y, z) left-handed y-up facing -z -> (x, z, y) right-handed z-up facing -y
+_AXES = np.array([[1.0, 0, 0, 0], [0, 0, 1, 0], [0, 1, 0, 0], [0, 0, 0, 1]])
 
 
 class ZeroADError(ValueError):
@@ -443,17 +448,18 @@ def assemble(unit, models, skeleton, notes):
                 transform, bone = world @ local, owner_bone
             model = models.model(prop.mesh) if prop.mesh else None
             if model is None:
-                notes.append(f"{prop.actor}: mesh {prop.mesh} missing, left out")
+                missing = f"mesh {prop.mesh} is missing" if prop.mesh else "has no mesh"
+                notes.append(f"{prop.actor}: {missing}, left out")
                 continue
             name = f"{point}:{prop.mesh}"
-            if model.n_bones:
-                if model.n_bones != n_bones or match_skeleton(model, [skeleton]) is None:
-                    notes.append(f"{prop.actor}: skinned on another skeleton ({model.n_bones} bones), "
-                                 "left out")
-                    continue
+            if model.n_bones and model.n_bones != n_bones and prop.mesh.startswith("skeletal/"):
+                notes.append(f"{prop.actor}: skinned on another creature's skeleton ({model.n_bones} "
+                             "bones), left out")
+                continue
+            if model.n_bones == n_bones:
                 vertices = transform_points(transform, model.positions)
                 parts.append(_Part(name, vertices, model.faces, _blend_weights(model, n_bones), -1))
-            else:
+            else:  # unskinned, or a prop mesh (bow, sling, shield apron) skinned on its own bones: rigid
                 weights = np.zeros((len(model.positions), n_bones))
                 weights[:, bone] = 1.0
                 parts.append(_Part(name, transform_points(transform, model.positions), model.faces,
@@ -530,10 +536,8 @@ def build_character(unit, models, skeleton, *, relative_path):
     world = transform_points(_AXES, vertices_game)
     to_unit = unit_box_matrix(world)
     vertices = transform_points(to_unit, world)
-    # PMD triangles wind clockwise seen from outside (the game's front faces): flip them outward.
-    faces = faces[:, ::-1].copy()
     if signed_volume(vertices, faces[part_ids[faces[:, 0]] == 0]) < 0:
-        notes.append("body encloses negative volume with the flipped winding; kept the file's winding")
+        notes.append("body encloses negative volume after the axis swap: all triangles flipped")
         faces = faces[:, ::-1].copy()
 
     to_cache = to_unit @ _AXES
