@@ -1,6 +1,9 @@
 """0 A.D. source: PMD/PSA round trips, skeleton depth-first order, prop weights, the real package when
 extracted under out/sources/0ad (skipped otherwise)."""
 
+import shutil
+import subprocess
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -185,21 +188,61 @@ def test_prop_is_weighted_one_on_its_prop_point_bone(tmp_path):
 
 @pytest.mark.skipif(not (REAL / ".extracted").is_file(),
                     reason="0ad-data not extracted under out/sources/0ad")
-def test_real_hoplite_assembles_with_shield_and_helmet(tmp_path):
-    chosen, models = zero_ad.select_units(REAL, seed=0, log=lambda message: None)
-    by_id = {identifier: (unit, skeleton) for identifier, unit, skeleton in chosen}
-    assert len(chosen) >= 300
-    points = {i: {point for point, _ in unit.props} for i, (unit, _) in by_id.items()}
-    hoplite = next(i for i in sorted(by_id)
-                   if "infantry_spearman" in i and {"shield_arm", "helmet"} <= points[i])
-    unit, skeleton = by_id[hoplite]
-    assert skeleton.id == "Biped" and len(skeleton.bone_names) == 46
-    character = zero_ad.build_character(unit, models, skeleton, relative_path=hoplite)
-    np.testing.assert_allclose(character.weights.sum(axis=1), 1.0, atol=1e-5)
-    names = " ".join(character.part_names)
-    assert "shield_arm:" in names and "helmet:" in names
+def test_real_hoplite_assembles_with_shield_and_helmet():
     from training.data.seglabels import character_labels
 
+    art = REAL / "art"
+    skeletons = zero_ad.load_skeletons(art / "skeletons")
+    models = zero_ad._Models(art)
+    actor = "units/athenians/infantry_spearman_b.xml"
+    unit = zero_ad.ActorLibrary(art).resolve(actor, np.random.default_rng(0))
+    assert unit.mesh.startswith("skeletal/")
+    skeleton = zero_ad.match_skeleton(models.model(unit.mesh), skeletons, unit.mesh)
+    assert skeleton.id == "Biped" and len(skeleton.bone_names) == 46
+    character = zero_ad.build_character(unit, models, skeleton, relative_path=actor)
+    np.testing.assert_allclose(character.weights.sum(axis=1), 1.0, atol=1e-5)
+    names = " ".join(character.part_names)
+    assert "shield_arm:" in names and "helmet:" in names and "weapon_R:" in names
+    shield_part = next(i for i, name in enumerate(character.part_names) if name.startswith("shield_arm:"))
+    assert character.part_rigid_bone[shield_part] == character.bone_names.index("shield_arm")
+    # facing -y with the left hand at +x; the body's triangles enclose positive volume
+    foot = character.bone_names.index("foot_L")
+    toes = character.vertices[character.weights[:, foot] > 0.5, 1] - character.heads[foot, 1]
+    assert -toes.min() > toes.max() and character.heads[character.bone_names.index("hand_L"), 0] > 0
+    assert not any("flipped" in note for note in character.meta["notes"])
     assert character_labels(character).humanoid
-    entries = zero_ad.build(REAL, tmp_path, seed=0, limit=2, log=lambda message: None)
-    assert [e["status"] for e in entries] == ["ok", "ok"]
+    # a sampled frame moves the rigid shield rigidly: its vertices keep their distances
+    assert character.n_frames > 0
+    shield = character.vertices[character.part_ids == shield_part]
+    posed = character.posed_vertices(character.n_frames - 1)[character.part_ids == shield_part]
+    np.testing.assert_allclose(np.linalg.norm(posed - posed[0], axis=1),
+                               np.linalg.norm(shield - shield[0], axis=1), atol=1e-5)
+    assert np.abs(posed - shield).max() > 1e-3
+
+
+@pytest.mark.skipif(shutil.which("dpkg-deb") is None, reason="needs dpkg-deb to build a tiny package")
+def test_fetch_extracts_a_tiny_package_once(tmp_path):
+    tree = tmp_path / "tree"
+    (tree / "DEBIAN").mkdir(parents=True)
+    (tree / "DEBIAN" / "control").write_text(
+        "Package: 0ad-data\nVersion: 0.0.1-1\nArchitecture: all\nMaintainer: test <t@t>\nDescription: t\n")
+    doc = tree / "usr/share/doc/0ad-data"
+    doc.mkdir(parents=True)
+    (doc / "copyright").write_text("Files: *\nLicense: CC-BY-SA-3.0\n")
+    public = tree / "usr/share/games/0ad/mods/public"
+    public.mkdir(parents=True)
+    with zipfile.ZipFile(public / "public.zip", "w") as archive:
+        archive.writestr("art/LICENSE.txt", "Wildfire Games")
+        archive.writestr("art/skeletons/tiny.xml", SKELETON_XML)
+        archive.writestr("art/textures/skip.dds", "not needed")
+    downloads = tmp_path / "downloads"
+    downloads.mkdir()
+    subprocess.run(["dpkg-deb", "--build", str(tree), str(downloads / "0ad-data_0.0.1-1_all.deb")],
+                   check=True, capture_output=True)
+    messages = []
+    root = zero_ad.fetch(downloads, messages.append)
+    assert (root / "art/skeletons/tiny.xml").read_text() == SKELETON_XML
+    assert (root / "copyright").read_text().startswith("Files: *")
+    assert not (root / "art/textures").exists() and not (downloads / "0ad" / "deb").exists()
+    assert zero_ad.fetch(downloads, messages.append) == root
+    assert messages[-1].endswith("already extracted")
