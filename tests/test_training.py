@@ -308,9 +308,9 @@ def test_the_script_wrappers_run_the_shared_entry_point_and_report_bad_data_in_o
 
 
 def test_training_sources_count_characters_by_split_id_prefix():
-    from training.export import source_of, training_sources
+    from training.export import source_name, training_sources
 
-    assert [source_of(i) for i in ("anny/a", "0ad/b/c.dae", "stk/k", "kaykit/Knight.glb", "anny.glb")] == [
+    assert [source_name(i) for i in ("anny/a", "0ad/b/c.dae", "stk/k", "kaykit/Knight.glb", "anny.glb")] == [
         "anny",
         "0ad",
         "stk",

@@ -31,16 +31,17 @@ SOURCE_PREFIXES = ("anny", "0ad", "stk")
 SHARED_SOURCE = "shared"
 
 
-def source_of(split_id: str) -> str:
+def source_name(split_id: str) -> str:
     """The training source of a split id: its first "/"-separated part when that is one of
-    `SOURCE_PREFIXES`, else "shared" (a path in the shared character folder)."""
+    `SOURCE_PREFIXES`, else "shared" (a path in the shared character folder; the split's own
+    `training.data.split.source_of` names the folders inside it instead)."""
     prefix = split_id.split("/", 1)[0]
     return prefix if prefix in SOURCE_PREFIXES else SHARED_SOURCE
 
 
 def training_sources(characters, ids: dict[str, str]) -> dict[str, int]:
     """{source: number of `characters`} (sorted by source), `ids` mapping a character to its split id."""
-    return dict(sorted(Counter(source_of(ids[character]) for character in characters).items()))
+    return dict(sorted(Counter(source_name(ids[character]) for character in characters).items()))
 
 
 def hardware_description(context: DistributedContext) -> dict:
@@ -89,7 +90,7 @@ def training_record(
     dict
         ``epochs_done``, ``stopped_by_time``, ``task``, ``trained_at``, ``data`` (folders, characters,
         sample and mesh counts, skipped characters, row subsampling, mean cage size),
-        ``training_sources`` ({source: training characters}, `source_of`), ``n_train_samples``,
+        ``training_sources`` ({source: training characters}, `source_name`), ``n_train_samples``,
         ``epochs`` (epochs trained, the same as ``epochs_done``), ``hyper_parameters``,
         ``preprocess_seconds``, ``train_seconds``, ``best_epoch``, ``hardware``, ``curve``.
     """

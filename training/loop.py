@@ -79,7 +79,8 @@ def save_training_state(
     """Write everything needed to resume after `epoch` (1-based, completed) to `path` atomically.
 
     This is the resume file (torch tensors and plain containers, loaded with ``weights_only=True``);
-    the shipped model is exported separately to the engine's npz + json format.
+    the shipped model is exported separately to the engine's npz + json format. `config` is the run's
+    `training.config.TrainConfig.as_dict`, which `load_training_state` compares with the resuming run's.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -277,6 +278,8 @@ def run_epochs(
         Epochs already completed (0 for a fresh run) and the total to reach.
     best_key : str
         Validation entry to minimise for the best-so-far record (e.g. "l1"; "error" for 1 - accuracy).
+    config : dict
+        The run's JSON-ready configuration, saved with every resume file (`save_training_state`).
     seed : int
         Seeds the per-epoch generator handed to `step_loss` (with the rank and the epoch).
     clip_grad_norm : float
