@@ -137,6 +137,7 @@ def test_figure_leaning_far_forward_is_not_upright():
 def test_name_tokens_and_sides():
     assert name_tokens("mixamorig:LeftUpLeg") == ["left", "up", "leg"]
     assert name_tokens("Skeleton_arm_joint_L__4_") == ["skeleton", "arm", "joint", "l"]
+    assert name_tokens("LHipJoint") == ["l", "hip", "joint"] and bone_side("RThumb") == "R"
     names = ("hand.l", "UpperArm.R", "arm-left", "r-thigh", "RightHand", "spine_01")
     assert [bone_side(n) for n in names] == ["L", "R", "L", "R", "R", None]
 

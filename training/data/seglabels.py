@@ -78,9 +78,11 @@ class HumanoidLabels:
 
 
 def name_tokens(name):
-    """Lower-case tokens of a bone name: `mixamorig:LeftUpLeg` -> ['left', 'up', 'leg']."""
+    """Lower-case tokens of a bone name: `mixamorig:LeftUpLeg` -> ['left', 'up', 'leg'];
+    a capital before a capitalised word is a token of its own (CMU's `LThumb` -> ['l', 'thumb'])."""
     name = name.split(":")[-1]
-    pieces = re.split(r"[^A-Za-z]+", re.sub(r"([a-z])([A-Z])", r"\1 \2", name))
+    name = re.sub(r"([A-Z])([A-Z][a-z])", r"\1 \2", re.sub(r"([a-z])([A-Z])", r"\1 \2", name))
+    pieces = re.split(r"[^A-Za-z]+", name)
     return [p.lower() for p in pieces if p]
 
 
