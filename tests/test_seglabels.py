@@ -152,3 +152,17 @@ def test_bad_shapes_raise():
     names, heads, parents, vertices, weights, _ = _figure(MIXAMO)
     with pytest.raises(ValueError, match="expected heads"):
         humanoid_labels(names, heads, parents, vertices, weights[:, :-1])
+
+
+def test_a_spear_held_down_to_the_floor_does_not_make_the_arm_a_leg():
+    names, heads, parents, vertices, weights, order = _figure(QUATERNIUS)
+    hand = order.index("hand.R")
+    spear = np.column_stack([np.full(20, -0.46), np.zeros(20), np.linspace(0.0, 1.0, 20)])  # to the ground
+    vertices = np.concatenate([vertices, spear])
+    weights = np.concatenate([weights, np.eye(len(order))[[hand] * 20]])
+    body = np.arange(len(vertices)) < len(vertices) - 20
+    assert not humanoid_labels(names, heads, parents, vertices, weights).humanoid  # the arm "reaches"
+    labels = humanoid_labels(names, heads, parents, vertices, weights, body=body)
+    assert labels.humanoid, labels.reason
+    assert SEGMENT_LABELS[labels.bone_labels[hand]] == "hand"
+    assert (labels.vertex_labels[~body] == labels.bone_labels[hand]).all()  # the spear is labelled too

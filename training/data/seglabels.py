@@ -123,18 +123,23 @@ def face_labels(vertex_labels, faces):
 
 
 def character_labels(character):
-    """`humanoid_labels` of a `training.data.character.Character`."""
+    """`humanoid_labels` of a `training.data.character.Character`; its rigid props (weapons, shields,
+    parts parented to one bone) do not count as body when telling legs from arms."""
+    body = character.part_rigid_bone[character.part_ids] < 0
     return humanoid_labels(character.bone_names, character.heads, character.parents,
-                           character.vertices, character.weights)
+                           character.vertices, character.weights, body=body if body.any() else None)
 
 
-def humanoid_labels(bone_names, heads, parents, vertices, weights, *, side_tolerance=0.02):
+def humanoid_labels(bone_names, heads, parents, vertices, weights, *, side_tolerance=0.02, body=None):
     """Label a character for segmentation (see module docstring).
 
     bone_names : list of B str; heads : (B,3) float64; parents : (B,) int64 (-1 root);
     vertices : (n,3) float64 rest pose, z up; weights : (n,B) rows summing to 1.
     side_tolerance : distance from the symmetry plane (fraction of the height) beyond which an
     unnamed bone counts as on a side.
+    body : (n,) bool or None, the vertices of the body (None: all). Only they decide whether a limb
+    reaches the floor (when the limb moves any of them), so a spear held down to the ground does not
+    make an arm a leg. Every vertex is labelled.
     Returns `HumanoidLabels`.
     """
     heads = np.asarray(heads, dtype=np.float64)
@@ -150,6 +155,7 @@ def humanoid_labels(bone_names, heads, parents, vertices, weights, *, side_toler
         )
     dominant = weights.argmax(axis=1)
     carries = np.bincount(dominant, minlength=n_bones) > 0
+    body = np.ones(len(vertices), dtype=bool) if body is None else np.asarray(body, dtype=bool)
     floor, top = vertices[:, 2].min(), vertices[:, 2].max()
     height = top - floor
     children = [[] for _ in range(n_bones)]
@@ -192,7 +198,8 @@ def humanoid_labels(bone_names, heads, parents, vertices, weights, *, side_toler
         dominated = np.isin(dominant, members)
         if not dominated.any():
             continue
-        lowest = vertices[dominated, 2].min()
+        reaching = dominated & body
+        lowest = vertices[reaching if reaching.any() else dominated, 2].min()
         kind = "leg" if lowest < floor + 0.15 * height else "arm"
         chain_kind[top_bone] = kind
         (legs if kind == "leg" else arms)[side[top_bone]].append(top_bone)
