@@ -211,6 +211,34 @@ def load_split(config: TrainConfig) -> Split:
     return Split(**resolved, ids=ids)
 
 
+def preprocess_options(config: TrainConfig, *, train_eps, validation_eps, **task_options):
+    """(training, validation) `training.preprocess.PreprocessOptions` of a run.
+
+    Training samples: cages at each of `train_eps` (one sample per mesh variant without a cage) around
+    the rest pose and ``posed_variants`` posed wild copies, at most ``max_rows`` rows. Validation
+    samples: the rest pose at `validation_eps`, at most ``validation_rows`` rows. `task_options` are
+    the task's own fields of `PreprocessOptions`.
+    """
+    from training import preprocess
+
+    options = preprocess.PreprocessOptions(
+        task=config.task,
+        eps_values=tuple(train_eps),
+        cage_faces=config.cage_faces,
+        max_cage_faces=config.max_cage_faces,
+        k=config.k,
+        max_rows=config.max_rows,
+        posed_variants=config.posed_variants,
+        seed=config.seed,
+        surface="mesh" if config.no_cage else "cage",
+        **task_options,
+    )
+    validation = dataclasses.replace(
+        options, eps_values=tuple(validation_eps), posed_variants=0, max_rows=config.validation_rows
+    )
+    return options, validation
+
+
 def preprocess_split(
     split: Split, options, validation_options, config: TrainConfig, context: DistributedContext
 ):

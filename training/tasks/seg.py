@@ -14,14 +14,13 @@ The best epoch is the one of the lowest validation error (1 - face accuracy).
 
 from __future__ import annotations
 
-import dataclasses
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from training import preprocess
+from training import dataset
 from training.config import SegConfig
 from training.dataset import CageSampleDataset, mesh_logits, mesh_logits_numpy
 from training.losses import faces_from_vertex_logits, segmentation_loss
@@ -30,24 +29,11 @@ BEST_KEY = "error"
 
 
 def preprocess_options(config: SegConfig):
-    """(training, validation) `training.preprocess.PreprocessOptions`: the training cage offsets (one
-    without a cage), validation at `test_eps` on the rest pose with up to `validation_rows` rows."""
-    options = preprocess.PreprocessOptions(
-        task="seg",
-        # without a cage there is no offset to augment: one sample per mesh variant
-        eps_values=(config.test_eps,) if config.no_cage else tuple(config.train_eps),
-        cage_faces=config.cage_faces,
-        max_cage_faces=config.max_cage_faces,
-        k=config.k,
-        max_rows=config.max_rows,
-        posed_variants=config.posed_variants,
-        seed=config.seed,
-        surface="mesh" if config.no_cage else "cage",
-    )
-    validation = dataclasses.replace(
-        options, eps_values=(config.test_eps,), posed_variants=0, max_rows=config.validation_rows
-    )
-    return options, validation
+    """(training, validation) `training.preprocess.PreprocessOptions`: cages at every `train_eps`
+    offset, validation at `test_eps`."""
+    # without a cage there is no offset to augment: one sample per mesh variant
+    train_eps = (config.test_eps,) if config.no_cage else config.train_eps
+    return dataset.preprocess_options(config, train_eps=train_eps, validation_eps=(config.test_eps,))
 
 
 def training_groups(records: list[dict]) -> list[list[dict]]:
@@ -116,15 +102,15 @@ def predict_faces(model, sample) -> np.ndarray:
     return faces_from_vertex_logits(vertex_logits, faces).argmax(dim=1).cpu().numpy()
 
 
-def validation_metrics(model, dataset: CageSampleDataset) -> dict:
+def validation_metrics(model, val_set: CageSampleDataset) -> dict:
     """Face accuracy per validation mesh (eps 0.005 cages), averaged over meshes; error = 1 - accuracy.
 
     ``per_character`` maps each validation mesh's character to its accuracy (kept in the checkpoint
     metadata, not in log.csv).
     """
     per_character = {}
-    for index in range(len(dataset)):
-        sample = dataset[index]
+    for index in range(len(val_set)):
+        sample = val_set[index]
         predicted = predict_faces(model, sample)
         per_character[sample["record"]["character"]] = float(
             np.mean(predicted == sample["arrays"]["face_labels"])

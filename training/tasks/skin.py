@@ -12,13 +12,12 @@ uses `vertices_per_step` of the stored rows (the full P of a 25K-vertex mesh on 
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from training import preprocess
+from training import dataset
 from training.config import SkinConfig
 from training.dataset import CageSampleDataset, mesh_logits, mesh_logits_numpy, step_rows
 from training.losses import skinning_loss
@@ -27,21 +26,13 @@ BEST_KEY = "l1"
 
 
 def preprocess_options(config: SkinConfig):
-    """(training, validation) `training.preprocess.PreprocessOptions`: one cage offset, validation on
-    the rest pose with up to `validation_rows` rows."""
-    options = preprocess.PreprocessOptions(
-        task="skin",
-        eps_values=(config.eps,),
-        cage_faces=config.cage_faces,
-        max_cage_faces=config.max_cage_faces,
-        k=config.k,
-        max_rows=config.max_rows,
-        posed_variants=config.posed_variants,
+    """(training, validation) `training.preprocess.PreprocessOptions`: one cage offset, `eps`."""
+    return dataset.preprocess_options(
+        config,
+        train_eps=(config.eps,),
+        validation_eps=(config.eps,),
         bone_distance_resolution=config.bone_distance_resolution,
-        seed=config.seed,
-        surface="mesh" if config.no_cage else "cage",
     )
-    return options, dataclasses.replace(options, posed_variants=0, max_rows=config.validation_rows)
 
 
 def training_groups(records: list[dict]) -> list[list[dict]]:
@@ -91,13 +82,13 @@ def predict(model, sample) -> np.ndarray:
     return torch.softmax(vertex_logits.double(), dim=1).cpu().numpy()
 
 
-def validation_metrics(model, dataset: CageSampleDataset) -> dict:
+def validation_metrics(model, val_set: CageSampleDataset) -> dict:
     """Mean over validation meshes of RigNet's metrics (`cagenet_engine.metrics.skinning_metrics`)."""
     from cagenet_engine.metrics import skinning_metrics
 
     per_mesh = []
-    for index in range(len(dataset)):
-        sample = dataset[index]
+    for index in range(len(val_set)):
+        sample = val_set[index]
         predicted = predict(model, sample)
         per_mesh.append(skinning_metrics(predicted, sample["arrays"]["weights"].astype(np.float64)))
     keys = ("l1", "precision", "recall", "f1")
