@@ -15,7 +15,13 @@ near-copies would make a subset one body), and so do toy rigs with fewer than 5 
 (Khronos SimpleSkin, RiggedSimple: too simple to measure anything). Characters that failed to load
 are listed under "excluded" with the reason. Hard-surface characters (robots: rigid plates moved by bones that
 geometry cannot reveal) are listed so metrics can be reported for organic and hard-surface
-characters apart.
+characters apart. Sources beyond the shared folder (training.data.sources) name their own families:
+one rig of the generated humans (anny/<rig>), one 0 A.D. body mesh with all its props and variants,
+one SuperTuxKart character. Once a split is committed it is frozen: its characters keep their subsets,
+new characters of a known family join that family's subset, the test subset takes no new family (so
+published test results stay comparable across sessions), generated characters only train, and new
+families of artist-painted characters are drawn into validation by the rule above, source by source
+and at most 8 characters per source and stratum (so no new source dominates validation).
 """
 
 import argparse
@@ -33,6 +39,8 @@ SUBSETS = ("train", "validation", "test")
 SEED = 4
 HELD_OUT_FRACTION = 0.15
 MIN_HELD_OUT_BONES = 5
+# characters of one new source drawn into validation, per stratum (humanoid or not), at most
+NEW_VALIDATION_CAP = 8
 # folders that hold the same characters, from different repositories
 FAMILY_MERGES = {
     "kaykit/adventurers_1.0_Floindil": "kaykit/adventurers",
@@ -78,9 +86,10 @@ def _entry_facts(cache_dir, character_id, entry):
     return facts["family"], bool(facts["humanoid"]), bool(facts["hard_surface"]), is_toy
 
 
-def _draw_held_out(families, humanoid_set, toys, rng, held_out_subsets):
+def _draw_held_out(families, humanoid_set, toys, rng, held_out_subsets, cap=None):
     """{family: subset}: families drawn in a seeded order, per stratum (humanoid or not), into the held-out
-    subsets until each holds HELD_OUT_FRACTION of the stratum; large families and toy rigs stay in train."""
+    subsets until each holds HELD_OUT_FRACTION of the stratum (at most `cap` characters when given); large
+    families and toy rigs stay in train."""
     assignment = {}
     for stratum_is_humanoid in (True, False):
         stratum = sorted(
@@ -88,6 +97,8 @@ def _draw_held_out(families, humanoid_set, toys, rng, held_out_subsets):
             if (sum(m in humanoid_set for m in members) * 2 > len(members)) == stratum_is_humanoid
         )
         target = HELD_OUT_FRACTION * sum(len(families[f]) for f in stratum)
+        if cap is not None:
+            target = min(target, cap)
         held = dict.fromkeys(held_out_subsets, 0)
         for family in [stratum[i] for i in rng.permutation(len(stratum))]:
             members = families[family]
@@ -141,9 +152,14 @@ def make_split(cache_dir, seed=SEED, previous=None):
     rng = np.random.default_rng(seed)
     humanoid_set = set(humanoid)
     open_families = {f: m for f, m in families.items() if f not in frozen and not generated.intersection(m)}
-    held_out_subsets = ("validation",) if previous is not None else ("test", "validation")
     assignment = dict(frozen)
-    assignment.update(_draw_held_out(open_families, humanoid_set, toys, rng, held_out_subsets))
+    if previous is None:
+        assignment.update(_draw_held_out(open_families, humanoid_set, toys, rng, ("test", "validation")))
+    else:  # per source, so one large new source does not make the validation set its own
+        for source in sorted({source_of(m[0]) for m in open_families.values()}):
+            mine = {f: m for f, m in open_families.items() if source_of(m[0]) == source}
+            assignment.update(_draw_held_out(mine, humanoid_set, toys, rng, ("validation",),
+                                             cap=NEW_VALIDATION_CAP))
     subsets = {name: [] for name in SUBSETS}
     for family, members in families.items():
         subsets[assignment.get(family, "train")].extend(members)
