@@ -132,24 +132,61 @@ def test_decimation_keeps_vertices_on_original_vertices():
     np.testing.assert_allclose(vertices[source_index], new_vertices, atol=1e-9)
 
 
-@pytest.mark.skipif(importlib.util.find_spec("pymeshlab") is None, reason="pymeshlab is not installed")
-def test_decimations_made_on_a_reference_shape_carry_over_to_another_shape_with_exact_rows():
+def test_closest_points_on_triangles_inside_on_an_edge_and_at_a_corner():
+    vertices = np.array([[0.0, 0, 0], [1.0, 0, 0], [0.0, 1, 0], [5.0, 5, 5], [6.0, 5, 5], [5.0, 6, 5]])
+    faces = np.array([[0, 1, 2], [3, 4, 5]])
+    points = np.array([[0.2, 0.3, 0.5], [0.5, -1.0, 0.0], [2.0, 0.0, 0.0]])
+    triangle, barycentric, distance = source.closest_points_on_triangles(points, vertices, faces)
+    np.testing.assert_array_equal(triangle, [0, 0, 0])
+    np.testing.assert_allclose(barycentric, [[0.5, 0.2, 0.3], [0.5, 0.5, 0.0], [0.0, 1.0, 0.0]], atol=1e-12)
+    np.testing.assert_allclose(distance, [0.5, 1.0, 1.0])
+
+
+def _two_spheres():
     sphere_vertices, sphere_faces = _sphere()
     vertices = np.vstack([sphere_vertices, sphere_vertices + [3.0, 0, 0]])
     faces = np.vstack([sphere_faces, sphere_faces + len(sphere_vertices)])
-    part_ids = np.repeat([0, 1], len(sphere_vertices))
+    return vertices, faces, np.repeat([0, 1], len(sphere_vertices))
+
+
+@pytest.mark.skipif(importlib.util.find_spec("pymeshlab") is None, reason="pymeshlab is not installed")
+def test_decimations_made_on_a_reference_shape_carry_over_to_another_shape_with_exact_rows():
+    vertices, faces, part_ids = _two_spheres()
     weights = np.column_stack([np.arange(len(vertices)), np.ones(len(vertices))]).astype(float)
     stretched = vertices * [1.0, 2.0, 0.5]  # the body being dressed; the reference is `vertices`
-    decimations = source.Decimations()
-    out = source.decimate_parts(stretched, faces, part_ids, ["a", "b"], weights, vertices, decimations,
-                                np.random.default_rng(0))
+    variants = source.MeshVariants()
+    out = source.vary_parts(stretched, faces, part_ids, ["a", "b"], weights, vertices, variants, "decimate",
+                            np.random.default_rng(0))
     new_vertices, new_faces, new_parts, new_weights, levels = out
     assert set(levels) == {"a", "b"} and len(new_faces) < len(faces)
-    original = new_weights[:, 0].astype(int)  # the weight row names the original vertex exactly
+    rows = weights / weights.sum(axis=1, keepdims=True)
+    original = np.round(new_weights[:, 0] / new_weights[:, 1]).astype(int)  # the row names its vertex
     np.testing.assert_array_equal(new_vertices, stretched[original])
+    np.testing.assert_allclose(new_weights, rows[original], rtol=1e-12)
     np.testing.assert_array_equal(new_parts, part_ids[original])
     assert (new_parts[new_faces] == new_parts[new_faces[:, :1]]).all()  # no face straddles two parts
-    assert len(decimations.cache) == 2
+    assert len(variants.cache) == 2
+
+
+@pytest.mark.skipif(importlib.util.find_spec("pymeshlab") is None, reason="pymeshlab is not installed")
+def test_remeshed_parts_follow_another_shape_and_interpolate_the_rows():
+    vertices, faces, part_ids = _two_spheres()
+    # rows linear in the position: interpolation on the (flat) triangles reproduces them exactly
+    first = (vertices[:, 0] + 1.5) / 6.0
+    weights = np.column_stack([first, 1 - first])
+    stretched = vertices * [1.0, 2.0, 0.5]
+    variants = source.MeshVariants()
+    out = source.vary_parts(stretched, faces, part_ids, ["a", "b"], weights, vertices, variants, "remesh",
+                            np.random.default_rng(1))
+    new_vertices, new_faces, new_parts, new_weights, levels = out
+    assert set(levels) == {"a", "b"} and len(new_faces) != len(faces)
+    np.testing.assert_allclose(new_weights.sum(axis=1), 1.0)
+    # the new vertices on the stretched shape are the stretched reference points they were bound to
+    on_reference = new_vertices / [1.0, 2.0, 0.5]
+    np.testing.assert_allclose(new_weights[:, 0], (on_reference[:, 0] + 1.5) / 6.0, atol=1e-9)
+    radius = np.linalg.norm(on_reference - np.where(new_parts[:, None] == 1, [3.0, 0, 0], 0.0), axis=1)
+    assert np.abs(radius - 1.0).max() < 0.05  # still on the unit spheres (up to the facets)
+    assert (new_parts[new_faces] == new_parts[new_faces[:, :1]]).all()
 
 
 class TinyRig:
@@ -171,7 +208,7 @@ class TinyRig:
         self.weights[8:] = [0.3, 0.7]
         self.parts = np.array([0] * 8 + [-1, -1])
         self.reference_rest = self.rest
-        self.decimations = source.Decimations()
+        self.variants = source.MeshVariants()
 
     def body(self, phenotype, local_changes, deltas):
         heads = np.array([[0.5, 0.5, 0.0], [0.5, 0.5, 1.0]])

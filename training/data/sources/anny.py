@@ -26,10 +26,14 @@ hair, eyebrows, eyelashes, teeth, tongue) and given random poses:
   "local-bone-world" deltas: identity is the rest pose), a uniformly random axis and an angle up to
   `_pose_limits` (larger at shoulders, elbows, hips and knees, small in the spine and face, none at
   the root); skinning matrices posed @ rest^-1 from anny's forward kinematics;
-- mesh variation: a seeded share (`DECIMATE_SHARE`) of bodies has its large parts decimated to one
-  of `DECIMATE_LEVELS` with pymeshlab's quadric edge collapse without optimal placement, so every
-  kept vertex is a vertex of the original part and carries its weight row exactly; the kept subset
-  and its triangles are computed once per part and level on anny's mean body (`Decimations`).
+- mesh variation: seeded shares of bodies have their large parts decimated (`DECIMATE_SHARE`, to one
+  of `DECIMATE_LEVELS`: pymeshlab's quadric edge collapse without optimal placement, so every kept
+  vertex is an original vertex and keeps its weight row exactly) or remeshed (`REMESH_SHARE`,
+  pymeshlab's isotropic explicit remeshing to one of `REMESH_LEVELS`; each new vertex is bound to
+  its closest point on the original triangles, and its row is the barycentric combination of the
+  triangle's rows). Both are computed once per part and level on anny's mean body and kept as a
+  binding (vertex triples, barycentric weights, new triangles) that any body shape reuses
+  (`MeshVariants`), like an asset's .mhclo.
 
 Ids `anny/<rig>/<number>`, family `anny/<rig>`, deterministic for a seed (each body draws from its own
 generator seeded by (seed, rig, number)). The characters are generated, not painted one by one:
@@ -68,7 +72,7 @@ LICENCE = "CC0-1.0"  # MPFB2 base mesh, targets, rigs and weights in anny's whee
 GENERATED = True
 ATTRIBUTION = ""
 # Bumped whenever this module's output changes, so stale cache files are rebuilt.
-BUILDER_VERSION = 1
+BUILDER_VERSION = 2
 ANNY_VERSION = "0.6.2"
 # anny's run-time requirements besides torch and numpy, without warp-lang (NVIDIA Warp: a GPU skinning
 # kernel anny only imports when asked for skinning_method="warp_lbs"; this module asks for "lbs")
@@ -78,9 +82,13 @@ DEFAULT_ASSETS = Path(os.environ.get("CAGENET_MAKEHUMAN_ASSETS", "/work/shared/d
 # rig -> number of bodies; weighted towards the small rigs
 RIGS = {"game_engine": 220, "mixamo": 220, "cmu_mb": 220, "makehuman": 140}
 FRAMES = 8
-DECIMATE_SHARE = 0.35
+# mesh variation: share of bodies whose large parts (>= VARY_MIN_FACES triangles) are decimated or
+# remeshed, and the levels one is drawn from per part
+DECIMATE_SHARE, REMESH_SHARE = 0.25, 0.2
 DECIMATE_LEVELS = (0.2, 0.3, 0.45, 0.6)  # kept share of a decimated part's faces
-DECIMATE_MIN_FACES = 400
+REMESH_LEVELS = (1.0, 1.4, 2.0)  # target edge length / the part's mean edge length
+VARY_MIN_FACES = 400
+REMESH_MAX_DISTANCE = 0.02  # of the part's size: a remeshed part farther off its original is kept as is
 TOPOLOGY = "makehuman-notongue"  # the tongue comes from the tongue01 asset when a body gets one
 # MakeHuman's frame (y up, decimetres) -> anny's (z up, metres): 0.1 * rotation of +90 degrees about x
 MAKEHUMAN_TO_ANNY = 0.1 * np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
@@ -432,6 +440,63 @@ def decimate_part(vertices, faces, target_faces):
     return new_vertices, new_faces, source.astype(np.int64), float(distance.max()) if len(distance) else 0.0
 
 
+def remesh_part(vertices, faces, edge_length):
+    """Isotropic explicit remeshing of one part (pymeshlab, reprojected onto the part).
+
+    vertices (n,3) float64, faces (m,3) int64, edge_length : target edge length (absolute)
+    -> new vertices (n',3) float64, faces (m',3) int64."""
+    import pymeshlab
+
+    meshes = pymeshlab.MeshSet()
+    meshes.add_mesh(pymeshlab.Mesh(vertex_matrix=vertices, face_matrix=faces.astype(np.int32)))
+    meshes.meshing_isotropic_explicit_remeshing(
+        iterations=4, targetlen=pymeshlab.PureValue(float(edge_length)), reprojectflag=True,
+    )
+    mesh = meshes.current_mesh()
+    return np.asarray(mesh.vertex_matrix(), dtype=np.float64), np.asarray(mesh.face_matrix(), dtype=np.int64)
+
+
+def closest_points_on_triangles(points, vertices, faces, candidates=16):
+    """Closest point of each point on a triangle mesh, searched among the `candidates` triangles with
+    the nearest centroids.
+
+    points (p,3), vertices (n,3) float64, faces (m,3) int64 -> triangle (p,) int64, barycentric
+    (p,3) float64 (non-negative, rows sum to 1), distance (p,) float64.
+    """
+    points, vertices = np.asarray(points, dtype=np.float64), np.asarray(vertices, dtype=np.float64)
+    corners = vertices[faces]  # (m,3,3)
+    count = min(candidates, len(faces))
+    _, near = cKDTree(corners.mean(axis=1)).query(points, k=count)
+    near = near.reshape(len(points), count)
+    a, b, c = (corners[near, i] for i in range(3))  # (p,C,3)
+    p = points[:, None, :]
+    options = []  # (barycentric (p,C,3), squared distance (p,C))
+    ab, ac, ap = b - a, c - a, p - a
+    d00, d01, d11 = (ab * ab).sum(-1), (ab * ac).sum(-1), (ac * ac).sum(-1)
+    d20, d21 = (ap * ab).sum(-1), (ap * ac).sum(-1)
+    denominator = d00 * d11 - d01 * d01
+    safe = np.where(np.abs(denominator) > 1e-30, denominator, 1.0)
+    v, w = (d11 * d20 - d01 * d21) / safe, (d00 * d21 - d01 * d20) / safe
+    inside = (np.abs(denominator) > 1e-30) & (v >= 0) & (w >= 0) & (v + w <= 1)
+    plane = np.stack([1 - v - w, v, w], axis=-1)
+    gap = a + v[..., None] * ab + w[..., None] * ac - p
+    options.append((plane, np.where(inside, (gap * gap).sum(-1), np.inf)))
+    for first, second, start, end in ((0, 1, a, b), (1, 2, b, c), (0, 2, a, c)):
+        edge = end - start
+        t = np.clip(((p - start) * edge).sum(-1) / np.maximum((edge * edge).sum(-1), 1e-300), 0.0, 1.0)
+        barycentric = np.zeros(plane.shape)
+        barycentric[..., first], barycentric[..., second] = 1 - t, t
+        gap = start + t[..., None] * edge - p
+        options.append((barycentric, (gap * gap).sum(-1)))
+    distances = np.stack([d for _, d in options])  # (4,p,C)
+    flat = distances.transpose(1, 0, 2).reshape(len(points), -1).argmin(axis=1)  # options x candidates
+    option, candidate = np.unravel_index(flat, (len(options), count))
+    rows = np.arange(len(points))
+    barycentric = np.stack([b for b, _ in options])[option, rows, candidate]
+    return (near[rows, candidate].astype(np.int64), barycentric,
+            np.sqrt(distances[option, rows, candidate]))
+
+
 # ---------------------------------------------------------------------------------------------------
 # anny
 
@@ -442,10 +507,10 @@ class RigModel:
     Attributes: rig (str); bone_names (B,) list; parents (B,) int64; weights (N,B) float64 dense rows
     of all N=19158 hm08 vertices (helpers included, rows sum to 1); faces (F,3) int64 triangles of the
     kept topology; parts (N,) int64 index into part_names (-1: helper without faces); part_names;
-    reference_rest (N,3) anny's mean body; decimations (`Decimations`, may be shared between rigs).
+    reference_rest (N,3) anny's mean body; variants (`MeshVariants`, may be shared between rigs).
     """
 
-    def __init__(self, rig, anny_cache, decimations=None):
+    def __init__(self, rig, anny_cache, variants=None):
         import anny
         import torch
         from anny.models.model_data import RigConfig
@@ -490,10 +555,10 @@ class RigModel:
             raise ValueError(f"anny rig {rig}: {int((self.parts[used] < 0).sum())} vertices with faces lie "
                              f"outside the groups {list(BODY_PARTS)} of base.obj")
         self.local_change_labels = list(model.local_change_labels)
-        # anny's mean body (every phenotype value 0.5), on which part decimations are computed
+        # anny's mean body (every phenotype value 0.5), on which part variants are computed
         identity = np.tile(np.eye(4), (1, n_bones, 1, 1))
         self.reference_rest = self.body({}, {}, identity)[0]
-        self.decimations = decimations if decimations is not None else Decimations()
+        self.variants = variants if variants is not None else MeshVariants()
 
     @staticmethod
     def check_frame(template, base_obj):
@@ -595,49 +660,74 @@ def split_parts(vertices, faces, part_ids):
     return pieces
 
 
-class Decimations:
-    """Decimated connectivity of each part, computed once per (part name, level) on a reference body
-    and reused on every body: a decimation without optimal placement keeps a subset of the part's
-    vertices, and that subset with its triangles is a valid coarser mesh of any shape of the part
-    (quadric edge collapse takes seconds on the 27k-triangle body; this makes it free after the first
-    time, and the result does not depend on which body asked first)."""
+class MeshVariants:
+    """Decimated and remeshed versions of each part, computed once per (method, part name, level) on a
+    reference body and reused on every body as a binding: new vertex k sits at
+    sum_i weights[k,i] * part_vertex[triples[k,i]] and takes the same combination of weight rows.
+    (Quadric edge collapse and remeshing take seconds on the 27k-triangle body; this makes them free
+    after the first time, and the result does not depend on which body asked first.)"""
 
     def __init__(self):
         self.cache = {}
 
-    def get(self, name, reference_vertices, faces, level):
-        """(kept (k',) int64 indices into the part's vertices, faces (f',3) int64 into the kept ones)."""
-        key = (name, level)
+    def get(self, method, name, reference_vertices, faces, level):
+        """(triples (k',3) int64 into the part's vertices, weights (k',3) float64, faces (f',3) int64),
+        or None when a remeshed vertex lies farther than REMESH_MAX_DISTANCE of the part's size from
+        the original part (the part is then left as it is)."""
+        key = (method, name, level)
         if key not in self.cache:
-            target = max(4, int(len(faces) * DECIMATE_LEVELS[level]))
-            kept_vertices, kept_faces, source, distance = decimate_part(reference_vertices, faces, target)
-            if distance > 1e-9 * float(np.ptp(reference_vertices, axis=0).max()):
-                raise ValueError(f"decimating {name}: a kept vertex lies {distance:.3g} from every original "
-                                 "vertex (pymeshlab moved vertices despite optimalplacement=False)")
-            self.cache[key] = (source, kept_faces)
+            size = float(np.ptp(reference_vertices, axis=0).max())
+            if method == "decimate":
+                target = max(4, int(len(faces) * DECIMATE_LEVELS[level]))
+                _, new_faces, source, distance = decimate_part(reference_vertices, faces, target)
+                if distance > 1e-9 * size:
+                    raise ValueError(f"decimating {name}: a kept vertex lies {distance:.3g} from every "
+                                     "original vertex (pymeshlab moved vertices, optimalplacement=False)")
+                triples = np.repeat(source[:, None], 3, axis=1)
+                weights = np.tile([1.0, 0.0, 0.0], (len(source), 1))
+            elif method == "remesh":
+                edges = reference_vertices[faces] - reference_vertices[np.roll(faces, 1, axis=1)]
+                mean_edge = float(np.linalg.norm(edges, axis=-1).mean())
+                target = REMESH_LEVELS[level] * mean_edge
+                new_vertices, new_faces = remesh_part(reference_vertices, faces, target)
+                triangle, weights, distance = closest_points_on_triangles(new_vertices, reference_vertices,
+                                                                          faces)
+                if distance.max() > REMESH_MAX_DISTANCE * size:
+                    self.cache[key] = None  # left the surface (the afro's crossing cards): keep the part
+                    return None
+                triples = faces[triangle]
+            else:
+                raise ValueError(f"unknown mesh variation {method!r}: 'decimate' or 'remesh'")
+            self.cache[key] = (triples, weights, new_faces)
         return self.cache[key]
 
 
-def decimate_parts(vertices, faces, part_ids, part_names, weights, reference, decimations, rng):
-    """Decimate every part with at least DECIMATE_MIN_FACES triangles to a random level of
-    DECIMATE_LEVELS (share of its faces kept), with `Decimations` made on `reference` (n,3), the same
-    parts on the reference body. Kept vertices carry their own weight rows.
+def vary_parts(vertices, faces, part_ids, part_names, weights, reference, variants, method, rng):
+    """Decimate or remesh (`method`) every part with at least VARY_MIN_FACES triangles to a random level
+    (DECIMATE_LEVELS or REMESH_LEVELS), with `MeshVariants` made on `reference` (n,3), the same parts on
+    the reference body. New vertices and weight rows are the variant's combinations of the old ones.
 
-    Returns vertices, faces, part_ids, weights, and {part name: level} of the decimated parts."""
+    Returns vertices, faces, part_ids, weights (rows sum to 1), and {part name: level}."""
     chunks_v, chunks_f, chunks_p, chunks_w, offset, levels = [], [], [], [], 0, {}
+    n_levels = len(DECIMATE_LEVELS if method == "decimate" else REMESH_LEVELS)
     for part, members, part_faces in split_parts(vertices, faces, part_ids):
-        kept = np.arange(len(members))
-        if len(part_faces) >= DECIMATE_MIN_FACES:
-            level = int(rng.integers(len(DECIMATE_LEVELS)))
-            kept, part_faces = decimations.get(part_names[part], reference[members], part_faces, level)
-            levels[part_names[part]] = DECIMATE_LEVELS[level]
-        chunks_v.append(vertices[members[kept]])
+        part_vertices, part_weights = vertices[members], weights[members]
+        if len(part_faces) >= VARY_MIN_FACES:
+            level = int(rng.integers(n_levels))
+            variant = variants.get(method, part_names[part], reference[members], part_faces, level)
+            if variant is not None:
+                triples, combination, part_faces = variant
+                part_vertices = np.einsum("kt,ktd->kd", combination, part_vertices[triples])
+                part_weights = np.einsum("kt,ktb->kb", combination, part_weights[triples])
+                levels[part_names[part]] = (DECIMATE_LEVELS if method == "decimate" else REMESH_LEVELS)[level]
+        chunks_v.append(part_vertices)
         chunks_f.append(part_faces + offset)
-        chunks_p.append(np.full(len(kept), part, dtype=np.int64))
-        chunks_w.append(weights[members[kept]])
-        offset += len(kept)
+        chunks_p.append(np.full(len(part_vertices), part, dtype=np.int64))
+        chunks_w.append(part_weights)
+        offset += len(part_vertices)
+    weights = np.concatenate(chunks_w)
     return (np.concatenate(chunks_v), np.concatenate(chunks_f), np.concatenate(chunks_p),
-            np.concatenate(chunks_w), levels)
+            weights / weights.sum(axis=1, keepdims=True), levels)
 
 
 def make_character(rig_model, assets, rng, *, frames=FRAMES, identifier=""):
@@ -652,13 +742,14 @@ def make_character(rig_model, assets, rng, *, frames=FRAMES, identifier=""):
     vertices, faces, part_ids, part_names, weights, clipped = dress_body(
         rest, rig_model.weights, rig_model.faces, rig_model.parts, rig_model.part_names, outfit
     )
-    decimated = bool(rng.random() < DECIMATE_SHARE)
+    draw = rng.random()
+    method = "decimate" if draw < DECIMATE_SHARE else "remesh" if draw < DECIMATE_SHARE + REMESH_SHARE else ""
     levels = {}
-    if decimated:
+    if method:
         reference = dress_body(rig_model.reference_rest, rig_model.weights, rig_model.faces,
                                rig_model.parts, rig_model.part_names, outfit)[0]
-        vertices, faces, part_ids, weights, levels = decimate_parts(
-            vertices, faces, part_ids, part_names, weights, reference, rig_model.decimations, rng
+        vertices, faces, part_ids, weights, levels = vary_parts(
+            vertices, faces, part_ids, part_names, weights, reference, rig_model.variants, method, rng
         )
     weights = weights / weights.sum(axis=1, keepdims=True)
     tails, tail_derived = derive_tails(heads, tails_imported, rig_model.parents)
@@ -701,8 +792,8 @@ def make_character(rig_model, assets, rng, *, frames=FRAMES, identifier=""):
             "phenotype": phenotype,
             "local_changes": local_changes,
             "assets": [asset.part_name for asset in outfit],
-            "decimated": decimated,
-            "decimation_levels": levels,
+            "mesh_variation": method or "none",
+            "mesh_variation_levels": levels,
             "clipped_weight_rows": clipped,
             "pose_edge_stretch_p99": [round(float(s), 4) for s in stretch[:, 0]],
             "pose_edge_stretch_max": [round(float(s), 4) for s in stretch[:, 1]],
@@ -710,7 +801,7 @@ def make_character(rig_model, assets, rng, *, frames=FRAMES, identifier=""):
             "signed_volume": signed_volume(vertices_unit, faces),
             "load_seconds": round(time.perf_counter() - started, 3),
             "notes": [f"generated by anny (rig {rig_model.rig}), dressed with {len(outfit)} MakeHuman assets"
-                      + (", decimated" if decimated else "")],
+                      + {"decimate": ", decimated", "remesh": ", remeshed", "": ""}[method]],
         },
     )
 
@@ -779,7 +870,7 @@ def build(root, cache_dir, *, seed=0, limit=None, log=print):
     assets = load_assets(root / "makehuman_assets")
     entries = []
     bodies = body_list(seed, limit)
-    rig_model, decimations = None, Decimations()
+    rig_model, variants = None, MeshVariants()
     for position, (rig, number) in enumerate(bodies, 1):
         identifier = f"{SOURCE}/{rig}/{number:04d}"
         cache_file = f"{SOURCE_FOLDER}/{rig}/{number:04d}-s{seed}-v{BUILDER_VERSION}.npz"
@@ -794,7 +885,7 @@ def build(root, cache_dir, *, seed=0, limit=None, log=print):
                     rig_model = None
                     log(f"anny: loading rig {rig} (the first time builds anny's cache, minutes)")
                     model_started = time.perf_counter()
-                    rig_model = RigModel(rig, root / "anny_cache", decimations)
+                    rig_model = RigModel(rig, root / "anny_cache", variants)
                     log(f"anny: rig {rig} ready in {time.perf_counter() - model_started:.1f} s")
                 rng = np.random.default_rng([seed, list(RIGS).index(rig), number])
                 character = make_character(rig_model, assets, rng, identifier=identifier)
