@@ -8,6 +8,7 @@ written to a character cache exactly as `training.data.build` writes real ones. 
 """
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -669,3 +670,178 @@ def test_a_soup_keeps_the_voxel_bone_distances_of_its_mesh():
     by_source[mesh.source_vertex] = distances["mesh"]
     # every soup vertex (three or more per mesh vertex) has exactly its source vertex's distances
     np.testing.assert_array_equal(distances["soup"], by_source[soup.source_vertex])
+
+
+# ---------------------------------------------------------------------------------------------------
+# sampling by source, preprocessing what the run draws
+
+
+def _fake_strata():
+    """(sources, generated) of 1,000 fake training characters: 600 generated anny, 300 0ad, 30 stk, 70
+    of the shared folder (3 of them generated)."""
+    sources = ["anny"] * 600 + ["0ad"] * 300 + ["stk"] * 30 + ["shared"] * 70
+    generated = [True] * 600 + [False] * 330 + [True] * 3 + [False] * 67
+    return sources, generated
+
+
+def _drawn_shares(drawn, sources):
+    counts = {}
+    for index in drawn:
+        counts[sources[index]] = counts.get(sources[index], 0) + 1
+    return {source: count / len(drawn) for source, count in counts.items()}
+
+
+def test_epoch_draws_follow_the_source_weights_and_the_generated_cap():
+    sources, generated = _fake_strata()
+    drawn = dataset.draw_epoch(sources, generated, 1000, seed=5, epoch=1, weights={"anny": 0.3, "0ad": 0.3})
+    shares = _drawn_shares(drawn, sources)
+    # the unnamed stk and shared split the remaining 0.4 as 30 : 70
+    expected = {"anny": 0.3, "0ad": 0.3, "stk": 0.12, "shared": 0.28}
+    assert set(shares) == set(expected)
+    for source, share in expected.items():
+        assert abs(shares[source] - share) <= 1.5 / 1000, (source, shares[source])
+    # a quota below a source's size takes distinct characters; 300 anny draws are 300 different ones
+    anny = [i for i in drawn if sources[i] == "anny"]
+    assert len(set(anny)) == len(anny) == 300
+    stk = [i for i in drawn if sources[i] == "stk"]  # 120 draws of 30 characters: each 4 times
+    assert sorted(np.bincount(stk)[600 + 300 :].tolist()) == [4] * 30
+
+    capped = dataset.draw_epoch(sources, generated, 2000, seed=5, epoch=1, max_generated_share=0.2)
+    synthetic = np.mean([generated[i] for i in capped])
+    assert abs(synthetic - 0.2) <= 1.5 / 2000
+    # the artist-made strata keep their proportions (0ad : stk : shared's 67 = 300 : 27 : 67)
+    artist = _drawn_shares([i for i in capped if not generated[i]], sources)
+    assert abs(artist["0ad"] - 300 / 394) < 0.01 and abs(artist["shared"] - 67 / 394) < 0.01
+
+    again = dataset.draw_epoch(sources, generated, 1000, seed=5, epoch=1, weights={"anny": 0.3, "0ad": 0.3})
+    other_epoch = dataset.draw_epoch(
+        sources, generated, 1000, seed=5, epoch=2, weights={"anny": 0.3, "0ad": 0.3}
+    )
+    assert np.array_equal(drawn, again) and not np.array_equal(drawn, other_epoch)
+    zero = dataset.draw_epoch(sources, generated, 500, seed=1, epoch=1, weights={"anny": 0.0})
+    assert not any(sources[i] == "anny" for i in zero)
+    few = dataset.draw_epoch(sources, generated, 4, seed=1, epoch=1)  # strata below one draw get none
+    assert len(few) == 4 and {sources[i] for i in few} <= {"anny", "0ad"}
+
+
+def test_source_weights_that_cannot_be_met_are_refused():
+    sources, generated = _fake_strata()
+    with pytest.raises(ValueError, match="no training character"):
+        dataset.stratum_shares(sources, generated, {"minetest": 0.1})
+    with pytest.raises(ValueError, match="add up to 0.9, not 1"):
+        dataset.stratum_shares(sources, generated, {"anny": 0.3, "0ad": 0.3, "stk": 0.1, "shared": 0.2})
+    with pytest.raises(ValueError, match="every character that can be drawn is generated"):
+        dataset.stratum_shares(["anny"] * 4, [True] * 4, {}, max_generated_share=0.5)
+    assert config.parse_source_weights("anny=0.3, 0ad=0.25") == {"anny": 0.3, "0ad": 0.25}
+    for text in ("anny", "anny=x", "=0.3", "anny=0.1,anny=0.2"):
+        with pytest.raises(ValueError, match="--source-weights"):
+            config.parse_source_weights(text)
+    with pytest.raises(SystemExit):  # argparse reports the malformed option
+        config.parse(["skin", "--source-weights", "anny:0.3"])
+    with pytest.raises(ValueError, match="add up to 1.2 > 1"):
+        config.parse(["skin", "--source-weights", "anny=0.6,0ad=0.6"])
+    with pytest.raises(ValueError, match="--max-generated-share"):
+        config.parse(["seg", "--max-generated-share", "1.5"])
+
+
+def test_without_sampling_options_an_epoch_is_every_mesh_once_in_the_old_order(tmp_path):
+    plain = config.parse(["skin", "--work-dir", str(tmp_path)])
+    assert not plain.samples_by_source
+    items = list(range(11))
+    context = device.DistributedContext(rank=0, world_size=1, local_rank=0, device=torch.device("cpu"))
+    sampler = dataset.epoch_sampler(plain, context, items)
+    old = device.make_sampler(items, context, plain.training_seed)
+    for epoch in (1, 2):
+        sampler.set_epoch(epoch)
+        old.set_epoch(epoch)
+        assert list(sampler) == list(old) and sorted(sampler) == items
+    weighted = config.parse(["skin", "--source-weights", "anny=0.3", "--samples-per-epoch", "40"])
+    assert weighted.samples_by_source and weighted.as_dict()["source_weights"] == {"anny": 0.3}
+    # a resume with other weights would draw other epochs: refused (the saved ones restore the draw)
+    model = torch.nn.Linear(2, 2)
+    optimizer, scheduler = loop.make_optimizer(model.parameters(), 1e-3, 4)
+    loop.save_training_state(tmp_path / "last.pt", model, optimizer, scheduler, 2, weighted.as_dict())
+    other = dict(weighted.as_dict(), source_weights={"anny": 0.5})
+    with pytest.raises(ValueError, match="source_weights"):
+        loop.load_training_state(tmp_path / "last.pt", model, config=other)
+    assert loop.load_training_state(tmp_path / "last.pt", model, config=weighted.as_dict())[0] == 2
+    # a state saved before the options existed reads as the old, unweighted epoch
+    loop.save_training_state(tmp_path / "old.pt", model, optimizer, scheduler, 1, plain.as_dict())
+    old_config = {k: v for k, v in plain.as_dict().items() if k not in loop.NEUTRAL_OPTION_VALUES}
+    loop.save_training_state(tmp_path / "older.pt", model, optimizer, scheduler, 1, old_config)
+    assert loop.load_training_state(tmp_path / "older.pt", model, config=plain.as_dict())[0] == 1
+
+
+def test_drawn_character_sampler_visits_every_variant_of_the_drawn_characters_and_resumes_the_draw():
+    sources, generated = _fake_strata()
+    names = [f"c{i}" for i in range(len(sources))]
+    groups = [name for name in names[::7] for _ in range(3)]  # three variants of every 7th character
+
+    def draws(epoch):
+        return dataset.draw_epoch(sources, generated, 200, 3, epoch, {"anny": 0.5})
+
+    sampler = dataset.DrawnCharacterSampler(groups, names, draws, seed=3)
+    for epoch in (1, 2, 3):
+        sampler.set_epoch(epoch)
+        visited = list(sampler)
+        drawn = [names[d] for d in draws(epoch)]
+        expected = sorted(i for i, character in enumerate(groups) for d in drawn if d == character)
+        assert sorted(visited) == expected and len(sampler) == len(visited)
+    fresh = dataset.DrawnCharacterSampler(groups, names, draws, seed=3)  # a resumed run at epoch 3
+    fresh.set_epoch(3)
+    assert list(fresh) == visited
+    ranks = [dataset.DrawnCharacterSampler(groups, names, draws, 3, rank=r, world_size=3) for r in range(3)]
+    for rank in ranks:
+        rank.set_epoch(3)
+    shares = [list(rank) for rank in ranks]
+    assert len({len(share) for share in shares}) == 1  # every rank takes the same number of steps
+    assert sorted(set(sum(shares, []))) == sorted(set(visited))
+
+
+def test_character_names_are_unique_for_anny_files_and_unchanged_for_hashed_stems():
+    assert preprocess.character_name(Path("x/Knight-84be7073be110bd4-v1.npz")) == "Knight-84be7073be110bd4-v1"
+    assert preprocess.character_name(Path("out/0ad/units__a-ff83274a91bddf25-v4.npz")) == (
+        "units__a-ff83274a91bddf25-v4"
+    )
+    assert preprocess.character_name(Path("anny/cmu_mb/0000-s0-v1.npz")) == "cmu_mb__0000-s0-v1"
+    assert preprocess.character_name(Path("anny/mixamo/0000-s0-v1.npz")) == "mixamo__0000-s0-v1"
+
+
+def test_a_weighted_run_preprocesses_only_the_characters_it_draws_and_the_tasks_share_cages(tmp_path):
+    import os
+
+    os.environ.setdefault("CAGENET_MVC_BACKEND", "numpy")
+    data_dir, split = write_cache(tmp_path / "characters")
+    index = json.loads((data_dir / "index.json").read_text())
+    index["anny/synthetic_0"].update(source="anny", generated=True)
+    (data_dir / "index.json").write_text(json.dumps(index))
+    common = [
+        "--data-dir", str(data_dir), "--split", str(split), "--cache-dir", str(tmp_path / "pre"),
+        "--work-dir", str(tmp_path / "w"), "--preprocess-only", "--epochs", "3", "--posed-variants", "1",
+        *TINY,
+    ]  # fmt: skip
+    loaded = dataset.load_split(config.parse(["skin", *common]))
+    assert loaded.sources == {
+        "synthetic_0-0000000000000000-v1": "anny",
+        "synthetic_1-0000000000000001-v1": "shared",
+        "synthetic_2-0000000000000002-v1": "shared",
+    }
+    assert loaded.generated["synthetic_0-0000000000000000-v1"] is True
+    per_source = dataset.load_split(config.parse(["skin", *common, "--limit-per-source", "1"]))
+    assert len(per_source.train) == 2  # one of each source (the split's training set has no more)
+
+    skin = train.main(["skin", *common, "--max-generated-share", "0"])  # never draws the anny character
+    samples = {Path(p).name.split("_")[0] for p in os.listdir(tmp_path / "pre" / "samples")}
+    assert skin["train_samples"] == 2 and samples == {"skin"}  # rest + one posed copy of synthetic_1
+    trained = {Path(p).name for p in os.listdir(tmp_path / "pre" / "samples") if "synthetic_0" in p}
+    assert not trained  # the undrawn character was not preprocessed
+    cached = {part: set(os.listdir(tmp_path / "pre" / part)) for part in ("cages", "operators")}
+    assert len(cached["cages"]) == 3  # synthetic_1's two variants, synthetic_2's rest pose (validation)
+    seg = train.main(
+        ["seg", *common, "--max-generated-share", "0", "--train-eps", "0.01", "--test-eps", "0.01"]
+    )
+    # the segmentation run's variants are the skinning run's (same seed, same draws of poses and wild
+    # changes): at the same offset their cages and operators are read, not rebuilt
+    assert seg["train_samples"] == 2 and seg["validation_samples"] == 1
+    assert {part: set(os.listdir(tmp_path / "pre" / part)) for part in cached} == cached
+    assert len(set(os.listdir(tmp_path / "pre" / "samples"))) == 2 * (3 + 3)  # .npz + .mvc.npy per sample

@@ -64,6 +64,21 @@ class TrainConfig:
         Vertex cap of a validation mesh; epochs between validations.
     time_budget_min : float
         Stop after the epoch that passes this many minutes (0: no limit).
+    source_weights : dict
+        {source: share of an epoch's drawn training characters} (``--source-weights anny=0.3,0ad=0.3``);
+        sources not named share the rest in proportion to their character counts. A character's source
+        is its index entry's "source" ("shared" for the shared folder's entries, which carry none).
+    max_generated_share : float or None
+        Generated characters (index "generated": true) make at most this share of an epoch's draws.
+    samples_per_epoch : int
+        Training characters drawn per epoch (0: as many as there are). With none of these three options
+        the epoch is the old one: every training mesh once, in DistributedSampler's seeded order; with
+        any of them the epoch is `training.dataset.draw_epoch` (every mesh variant of each drawn
+        character, in a seeded order), and only the characters some epoch of the run draws are
+        preprocessed.
+    limit_per_source : int
+        Keep only the first N training characters of each source, in split order (0: all); with
+        ``preprocess_only`` it warms the cache source by source.
     preprocess_only, ship : bool
         Stop after filling the preprocessing cache; copy the checkpoint to cagenet_engine/checkpoints/.
     lr, epochs, halve_every, cage_faces, max_cage_faces, max_rows, posed_variants
@@ -96,6 +111,10 @@ class TrainConfig:
     validation_rows: int = 20000
     validate_every: int = 2
     time_budget_min: float = 0.0
+    source_weights: dict[str, float] = dataclasses.field(default_factory=dict)
+    max_generated_share: float | None = None
+    samples_per_epoch: int = 0
+    limit_per_source: int = 0
     preprocess_only: bool = False
     ship: bool = False
     lr: float | None = None
@@ -119,11 +138,31 @@ class TrainConfig:
             self.resume = self.work_dir / "last.pt"
         elif self.resume is not None:
             self.resume = Path(self.resume)
+        if isinstance(self.source_weights, str):
+            self.source_weights = parse_source_weights(self.source_weights)
+        self.source_weights = {str(k): float(v) for k, v in dict(self.source_weights).items()}
+        if any(not 0.0 <= v <= 1.0 for v in self.source_weights.values()):
+            raise ValueError(f"--source-weights shares must lie in [0, 1], got {self.source_weights}")
+        if sum(self.source_weights.values()) > 1.0 + 1e-9:
+            raise ValueError(
+                f"--source-weights add up to {sum(self.source_weights.values()):g} > 1: they are shares of "
+                "an epoch's draws"
+            )
+        if self.max_generated_share is not None and not 0.0 <= self.max_generated_share <= 1.0:
+            raise ValueError(f"--max-generated-share must lie in [0, 1], got {self.max_generated_share}")
+        if self.samples_per_epoch < 0 or self.limit_per_source < 0:
+            raise ValueError("--samples-per-epoch and --limit-per-source must be >= 0 (0: all characters)")
         if self.no_cage and self.ship:
             raise ValueError(
                 "--ship with --no-cage: the no-cage network is the evaluation's baseline and the engine runs "
                 f"networks on cages; drop --ship (training/evaluate.py reads <work-dir>/{self.TASK}.npz)"
             )
+
+    @property
+    def samples_by_source(self) -> bool:
+        """Whether an epoch is drawn by `training.dataset.draw_epoch` (any sampling option given) rather
+        than being every training mesh once."""
+        return bool(self.source_weights or self.max_generated_share is not None or self.samples_per_epoch)
 
     @property
     def task(self) -> str:
@@ -237,9 +276,32 @@ class TrainConfig:
             help="stop after the epoch that passes this many minutes of training (default 0: no limit)",
         )
         parser.add_argument(
+            "--source-weights",
+            type=_source_weights_argument,
+            help="share of an epoch's drawn training characters per source, e.g. anny=0.3,0ad=0.3 (sources "
+            "not named share the rest in proportion to their counts; 'shared' is the shared folder)",
+        )
+        parser.add_argument(
+            "--max-generated-share",
+            type=float,
+            help='generated characters (index "generated": true) make at most this share of an epoch',
+        )
+        parser.add_argument(
+            "--samples-per-epoch",
+            type=int,
+            help="training characters drawn per epoch, each with all its mesh variants (default 0: as many "
+            "as there are; with no sampling option at all an epoch is every training mesh once)",
+        )
+        parser.add_argument(
+            "--limit-per-source",
+            type=int,
+            help="keep only the first N training characters of each source (0: all); with "
+            "--preprocess-only it warms the cache source by source",
+        )
+        parser.add_argument(
             "--preprocess-only",
             action="store_true",
-            help="fill the preprocessing cache for the split's characters, then stop",
+            help="fill the preprocessing cache for the characters the run would draw, then stop",
         )
         parser.add_argument(
             "--ship", action="store_true", help="copy the exported checkpoint to cagenet_engine/checkpoints/"
@@ -407,6 +469,30 @@ class SegConfig(TrainConfig):
 
 
 CONFIGS = {config.TASK: config for config in (SkinConfig, SegConfig)}
+
+
+def parse_source_weights(text: str) -> dict[str, float]:
+    """``"anny=0.3,0ad=0.3"`` -> {"anny": 0.3, "0ad": 0.3} (``--source-weights``); ValueError if malformed."""
+    weights = {}
+    for part in filter(None, (p.strip() for p in str(text).split(","))):
+        source, equals, value = part.partition("=")
+        try:
+            share = float(value)
+        except ValueError:
+            share = None
+        if not equals or not source.strip() or share is None:
+            raise ValueError(f"--source-weights wants source=share pairs like anny=0.3,0ad=0.3, got {part!r}")
+        if source.strip() in weights:
+            raise ValueError(f"--source-weights names {source.strip()!r} twice")
+        weights[source.strip()] = share
+    return weights
+
+
+def _source_weights_argument(text: str) -> dict[str, float]:
+    try:
+        return parse_source_weights(text)
+    except ValueError as error:  # argparse prints an ArgumentTypeError's own message
+        raise argparse.ArgumentTypeError(str(error)) from error
 
 
 def _field_defaults(cls) -> dict:

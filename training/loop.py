@@ -23,11 +23,11 @@ import torch.distributed as dist
 from torch.utils.data import Dataset, DistributedSampler
 
 from training.config import TrainConfig
+from training.dataset import epoch_sampler
 from training.device import (
     DistributedContext,
     all_reduce_mean,
     any_rank,
-    make_sampler,
     unwrap_model,
     wrap_model,
 )
@@ -64,7 +64,16 @@ def make_optimizer(
 
 # Options added after runs were saved, with the value that reproduces the behaviour from before they
 # existed: a configuration (saved or current) that lacks one of them is compared as having this value.
-NEUTRAL_OPTION_VALUES = {"weight_decay": 0.0, "label_smoothing": 0.0, "width": 0, "train_seed": None}
+NEUTRAL_OPTION_VALUES = {
+    "weight_decay": 0.0,
+    "label_smoothing": 0.0,
+    "width": 0,
+    "train_seed": None,
+    "source_weights": {},
+    "max_generated_share": None,
+    "samples_per_epoch": 0,
+    "limit_per_source": 0,
+}
 
 
 def save_training_state(
@@ -417,7 +426,7 @@ def train(
         optimizer=optimizer,
         scheduler=scheduler,
         dataset=dataset,
-        sampler=make_sampler(dataset, context, config.training_seed),
+        sampler=epoch_sampler(config, context, dataset),
         step_loss=step_loss,
         validate=validate,
         context=context,

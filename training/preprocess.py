@@ -33,6 +33,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import re
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -44,6 +45,7 @@ PREPROCESS_VERSION = 1
 MIRROR_TOLERANCE = 1e-4  # unit-box units: vertices this close to each other's mirror image are a pair
 BONE_MIRROR_TOLERANCE = 0.02  # unit-box units, on the mean of head and tail distances
 SURFACES = ("cage", "mesh")
+CONTENT_HASH_STEM = re.compile(r"-[0-9a-f]{16}-v[0-9]+$")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -278,8 +280,9 @@ def preprocess_character(character_path: Path, options: PreprocessOptions, cache
 
     character_path = Path(character_path)
     cache_dir = Path(cache_dir)
+    loading = time.perf_counter()
     character = load_character(character_path)
-    name = character_path.stem
+    name = character_name(character_path)
     rest_face_labels = None
     if options.task == "seg":
         from training.data import seglabels
@@ -293,8 +296,10 @@ def preprocess_character(character_path: Path, options: PreprocessOptions, cache
     bones = character.deform_bones()
     rest_mirror = mirror_pairs(character.vertices)
     bone_mirror = bone_mirror_map(character.heads[bones], character.tails[bones])
+    variants = make_variants(character, options, rng)
+    load_seconds = time.perf_counter() - loading
     records = []
-    for variant in make_variants(character, options, rng):
+    for variant in variants:
         mirror = variant_mirror(variant, rest_mirror)
         row_rng = np.random.default_rng([options.seed, int(_hash(name, variant.tag)[:8], 16)])
         for eps in options.eps_values:
@@ -310,6 +315,7 @@ def preprocess_character(character_path: Path, options: PreprocessOptions, cache
                     records.append(json.loads(str(archive["record_json"])))
                 continue
             started = time.perf_counter()
+            stage = _StageClock()
             mesh = variant.mesh
             if on_mesh:
                 cage_vertices, cage_faces, surface_index = mesh_surface(
@@ -321,9 +327,11 @@ def preprocess_character(character_path: Path, options: PreprocessOptions, cache
                 cage_vertices, cage_faces, cage_info = cached_cage(
                     mesh.vertices, mesh.faces, eps, options, cache_dir
                 )
+            stage.lap("cage")
             operators = CageOperators.compute(
                 cage_vertices, cage_faces, k=options.k, cache_dir=cache_dir / "operators"
             )
+            stage.lap("operators")
             arrays = {"cage_vertices": cage_vertices, "cage_faces": cage_faces}
             if on_mesh:  # the network's output vertex of every mesh vertex (`mesh_surface`)
                 arrays["surface_index"] = surface_index
@@ -357,8 +365,10 @@ def preprocess_character(character_path: Path, options: PreprocessOptions, cache
                     hks=network.segmentation_features(operators).astype(np.float32),
                 )
             arrays["rows"] = rows
+            stage.lap("features")
             if not on_mesh:
                 mvc = CageBinding(mesh.vertices, cage_vertices, cage_faces).matrix(rows).astype(np.float32)
+            stage.lap("mvc")
             record = {
                 "character": name,
                 "variant": variant.tag,
@@ -376,7 +386,10 @@ def preprocess_character(character_path: Path, options: PreprocessOptions, cache
                 "cage": cage_info,
                 "n_bones": int(len(bones)),
                 "seconds": time.perf_counter() - started,
+                # the character's loading, labels and variants, counted once (on its first new sample)
+                "stage_seconds": {"load": load_seconds, **stage.seconds},
             }
+            load_seconds = 0.0
             arrays["record_json"] = np.array(json.dumps(record))
             sample_path.parent.mkdir(parents=True, exist_ok=True)
             if not on_mesh:
@@ -386,6 +399,32 @@ def preprocess_character(character_path: Path, options: PreprocessOptions, cache
             os.replace(sample_path.with_name(sample_path.name + ".partial.npz"), sample_path)
             records.append(record)
     return records
+
+
+class _StageClock:
+    """Seconds per named stage of one sample (`lap` closes the stage that ran since the last lap)."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+        self._last = time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.seconds[name] = self.seconds.get(name, 0.0) + now - self._last
+        self._last = now
+
+
+def character_name(character_path: Path) -> str:
+    """The name of a character in sample records and file names: the cache file's stem, qualified by its
+    folder when the stem does not carry a content hash (anny's rig folders each hold a ``0000-s0-v1``).
+
+    Stems like ``Knight-84be7073be110bd4-v1`` (the builder's ``<name>-<sha256[:16]>-v<version>``) stay as
+    they are, so the caches built before this rule keep their names.
+    """
+    path = Path(character_path)
+    if CONTENT_HASH_STEM.search(path.stem):
+        return path.stem
+    return f"{path.parent.name}__{path.stem}"
 
 
 def _key_options(options: PreprocessOptions) -> dict:
@@ -501,7 +540,7 @@ def preprocess_all(
         for path, result in zip(paths, results, strict=True):
             records.extend(result)
             log(
-                f"preprocess {options.task}: {path.stem} -> {len(result)} samples "
+                f"preprocess {options.task}: {character_name(path)} -> {len(result)} samples "
                 f"({time.perf_counter() - started:.0f} s)"
             )
         return records
@@ -518,8 +557,8 @@ def preprocess_all(
                 result = future.result()
                 records.extend(result)
                 log(
-                    f"preprocess {options.task}: {path.stem} -> {len(result)} samples "
-                f"({time.perf_counter() - started:.0f} s)"
+                    f"preprocess {options.task}: {character_name(path)} -> {len(result)} samples "
+                    f"({time.perf_counter() - started:.0f} s)"
                 )
     finally:
         for k, v in saved.items():
@@ -537,4 +576,4 @@ def _safe_preprocess(path: Path, options: PreprocessOptions, cache_dir: Path) ->
     try:
         return preprocess_character(path, options, cache_dir)
     except Exception as error:  # one broken character must not lose the whole pool's work
-        return [{"character": Path(path).stem, "error": f"{type(error).__name__}: {error}"}]
+        return [{"character": character_name(path), "error": f"{type(error).__name__}: {error}"}]
