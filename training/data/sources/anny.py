@@ -72,7 +72,7 @@ LICENCE = "CC0-1.0"  # MPFB2 base mesh, targets, rigs and weights in anny's whee
 GENERATED = True
 ATTRIBUTION = ""
 # Bumped whenever this module's output changes, so stale cache files are rebuilt.
-BUILDER_VERSION = 2
+BUILDER_VERSION = 3
 ANNY_VERSION = "0.6.2"
 # anny's run-time requirements besides torch and numpy, without warp-lang (NVIDIA Warp: a GPU skinning
 # kernel anny only imports when asked for skinning_method="warp_lbs"; this module asks for "lbs")
@@ -89,6 +89,7 @@ DECIMATE_LEVELS = (0.2, 0.3, 0.45, 0.6)  # kept share of a decimated part's face
 REMESH_LEVELS = (1.0, 1.4, 2.0)  # target edge length / the part's mean edge length
 VARY_MIN_FACES = 400
 REMESH_MAX_DISTANCE = 0.02  # of the part's size: a remeshed part farther off its original is kept as is
+LOCAL_CHANGES_LEFT_OUT = ("head-trans", "neck-trans", "torso-trans", "hip-trans", "hand-trans", "foot-trans")
 TOPOLOGY = "makehuman-notongue"  # the tongue comes from the tongue01 asset when a body gets one
 # MakeHuman's frame (y up, decimetres) -> anny's (z up, metres): 0.1 * rotation of +90 degrees about x
 MAKEHUMAN_TO_ANNY = 0.1 * np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
@@ -613,7 +614,10 @@ def sample_phenotype(rng):
 
 
 def sample_local_changes(labels, rng):
-    """{label: value}: none (40%) or 1-12 of anny's local changes with values in [-0.8, 0.8]."""
+    """{label: value}: none (40%) or 1-12 of anny's local changes with values in [-0.8, 0.8], leaving
+    out those that move a whole body part (`LOCAL_CHANGES_LEFT_OUT`: `torso-trans-out` shifts the torso
+    sideways off the legs, which made a body's spine bones stand off its symmetry plane)."""
+    labels = [label for label in labels if not any(word in label for word in LOCAL_CHANGES_LEFT_OUT)]
     if not labels or rng.random() < 0.4:
         return {}
     count = int(rng.integers(1, 13))
