@@ -73,7 +73,8 @@ CHECKS = {
     "max_4": f"at most {MAX_INFLUENCES} influences per vertex",
     "groups_are_bones": "every vertex group written names a bone of the armature",
     "modifier": "exactly one Armature modifier points at the armature, and no other armature's modifier "
-    "deforms through the groups Skin wrote",
+    "deforms through the groups Skin wrote (such a leftover modifier moves the mesh too wherever that "
+    "armature leaves its rest pose)",
     "parent": "every mesh parented to the armature",
     "pose": f"every pose bone's matrix_basis unchanged (within {POSE_TOLERANCE:g})",
     "action": "the armature's action unchanged",
