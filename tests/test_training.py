@@ -798,6 +798,17 @@ def test_drawn_character_sampler_visits_every_variant_of_the_drawn_characters_an
     assert sorted(set(sum(shares, []))) == sorted(set(visited))
 
 
+def test_the_per_source_limit_keeps_a_seeded_spread_that_grows_by_inclusion():
+    sources, _ = _fake_strata()
+    small, large = (dataset.per_source_subset(sources, limit, seed=0) for limit in (20, 50))
+    counts = {s: int(sum(k for k, src in zip(small, sources, strict=True) if src == s)) for s in set(sources)}
+    assert counts == {"anny": 20, "0ad": 20, "stk": 20, "shared": 20}
+    assert np.all(large[small]) and large.sum() == 50 * 3 + 30  # stk has only 30
+    anny = np.flatnonzero(small[:600])
+    assert anny.max() - anny.min() > 300  # spread over the source, not its first 20
+    assert not np.array_equal(small, dataset.per_source_subset(sources, 20, seed=1))
+
+
 def test_character_names_are_unique_for_anny_files_and_unchanged_for_hashed_stems():
     assert preprocess.character_name(Path("x/Knight-84be7073be110bd4-v1.npz")) == "Knight-84be7073be110bd4-v1"
     assert preprocess.character_name(Path("out/0ad/units__a-ff83274a91bddf25-v4.npz")) == (

@@ -77,8 +77,9 @@ class TrainConfig:
         character, in a seeded order), and only the characters some epoch of the run draws are
         preprocessed.
     limit_per_source : int
-        Keep only the first N training characters of each source, in split order (0: all); with
-        ``preprocess_only`` it warms the cache source by source.
+        Keep only N training characters of each source, a choice seeded by `seed` that grows by
+        inclusion with N (`training.dataset.per_source_subset`; 0: all); with ``preprocess_only`` it
+        warms the cache source by source.
     preprocess_only, ship : bool
         Stop after filling the preprocessing cache; copy the checkpoint to cagenet_engine/checkpoints/.
     lr, epochs, halve_every, cage_faces, max_cage_faces, max_rows, posed_variants
@@ -295,8 +296,8 @@ class TrainConfig:
         parser.add_argument(
             "--limit-per-source",
             type=int,
-            help="keep only the first N training characters of each source (0: all); with "
-            "--preprocess-only it warms the cache source by source",
+            help="keep only N training characters of each source, a seeded choice (a larger N keeps a "
+            "superset; 0: all); with --preprocess-only it warms the cache source by source",
         )
         parser.add_argument(
             "--preprocess-only",

@@ -196,7 +196,8 @@ def load_split(config: TrainConfig) -> Split:
     The split (`training/split.json`, written by `training.data.split`) lists characters by their path
     relative to the source data folder; `training.data.split.cache_files` resolves them in the character
     cache and refuses a cache that lacks any of them. ``limit`` N keeps the first N of train and of
-    validation (smoke runs); ``limit_per_source`` N keeps the first N training characters of each source.
+    validation (smoke runs); ``limit_per_source`` N keeps N training characters of each source
+    (`per_source_subset`).
     """
     from training.data.build import load_index
     from training.data.split import cache_files
@@ -227,20 +228,31 @@ def load_split(config: TrainConfig) -> Split:
     sources = {name: character_source(index.get(split_id, {})) for name, split_id in ids.items()}
     generated = {name: bool(index.get(split_id, {}).get("generated")) for name, split_id in ids.items()}
     if config.limit_per_source:
-        taken = Counter()
-        kept = []
-        for path in resolved["train"]:
-            source = sources[character_name(path)]
-            taken[source] += 1
-            if taken[source] <= config.limit_per_source:
-                kept.append(path)
-        resolved["train"] = kept
+        train_sources = [sources[character_name(path)] for path in resolved["train"]]
+        keep = per_source_subset(train_sources, config.limit_per_source, config.seed)
+        resolved["train"] = [path for path, kept in zip(resolved["train"], keep, strict=True) if kept]
     if config.limit:
         resolved["train"] = resolved["train"][: config.limit]
         resolved["validation"] = resolved["validation"][: config.limit]
     if not resolved["train"] or not resolved["validation"]:
         raise ValueError(f"{split_path} with {data_dir}: no training or validation characters")
     return Split(**resolved, ids=ids, sources=sources, generated=generated)
+
+
+def per_source_subset(sources: list[str], limit: int, seed: int) -> np.ndarray:
+    """(n,) bool: at most `limit` characters of each source, a seeded random choice (split order kept).
+
+    Each source's characters are ranked by a permutation seeded by (seed, source) and the first `limit`
+    ranks kept, so a larger limit keeps a superset (the cache warmed for N serves every run up to N)
+    and the choice spreads over the source instead of taking its first families in split order.
+    """
+    sources = list(sources)
+    keep = np.zeros(len(sources), dtype=bool)
+    for source in sorted(set(sources)):
+        members = np.flatnonzero(np.array([s == source for s in sources]))
+        ranks = np.random.default_rng([int(seed), *source.encode()]).permutation(len(members))
+        keep[members[ranks < limit]] = True
+    return keep
 
 
 def character_source(entry: dict) -> str:
