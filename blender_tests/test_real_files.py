@@ -27,18 +27,18 @@ needs_data = pytest.mark.skipif(
 
 # (quirk, path under the characters folder); seconds are this 2-core machine's, shared with other work
 QUICK_CASES = [
-    # the glTF importer leaves the first frame of the first animation on the bones (about 10 s)
+    # the glTF importer leaves the first frame of the first animation on the bones (about 4-10 s)
     ("posed glTF", "khronos_gltf_samples/RiggedSimple/RiggedSimple.glb"),
-    # IK pole targets (deform bones) far outside the mesh's bounding box; posed too (about 20 s)
+    # IK pole targets (deform bones) far outside the mesh's bounding box; posed too (about 10-20 s)
     ("pole targets outside the mesh", "quaternius_fbx/Animated_Men_Characters_Feb_2019/Male_Casual.fbx"),
-    # the stock bpy 5.0 FBX importer aborts on the light in this file; posed too (about 20 s)
+    # the stock bpy 5.0 FBX importer aborts on the light in this file; posed too (about 10-20 s)
     ("FBX with a light", "quaternius_fbx/Animals_Pack_Oct_2016/bird.fbx"),
+    # 12 rigid parts parented to bones with no vertex groups, plus 2 skinned meshes (about 10-40 s)
+    ("rigid multi-part FBX", "quaternius_fbx/Animated_Robot_Oct_2018/Robot.fbx"),
 ]
 SLOW_CASES = [
-    # 12 rigid parts parented to bones with no vertex groups, plus 2 skinned meshes (about 40 s)
-    ("rigid multi-part FBX", "quaternius_fbx/Animated_Robot_Oct_2018/Robot.fbx"),
     # posed KayKit glTF with 76 actions, helmet and weapons parented to bones; humanoid, so Segment runs
-    # (about 90 s)
+    # (about 35-90 s)
     ("rigid multi-part posed glTF, Segment", "kaykit/adventurers_1.0_Knight_defold/Knight.glb"),
 ]
 FBX_IMPORTERS = ("fbx (stock)", "fbx (stock aborts on a light; loader workaround)")
