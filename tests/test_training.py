@@ -856,3 +856,13 @@ def test_a_weighted_run_preprocesses_only_the_characters_it_draws_and_the_tasks_
     assert seg["train_samples"] == 2 and seg["validation_samples"] == 1
     assert {part: set(os.listdir(tmp_path / "pre" / part)) for part in cached} == cached
     assert len(set(os.listdir(tmp_path / "pre" / "samples"))) == 2 * (3 + 3)  # .npz + .mvc.npy per sample
+
+    # a weighted training run steps through the drawn characters' meshes and records its weights
+    trained = [part for part in common if part not in ("--preprocess-only",)]
+    work = tmp_path / "w"
+    train.main(["skin", *trained, "--epochs", "1", "--max-generated-share", "0", "--samples-per-epoch", "2"])
+    metadata = json.loads((work / "skin.json").read_text())
+    hyper = metadata["training"]["hyper_parameters"]
+    assert hyper["max_generated_share"] == 0.0 and hyper["samples_per_epoch"] == 2
+    assert metadata["training"]["data"]["train_characters"] == ["synthetic_1-0000000000000001-v1"]
+    assert len(loop.LossLog(work / "log.csv", work / "curves.png").rows()) == 1
