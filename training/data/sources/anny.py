@@ -31,7 +31,7 @@ hair, eyebrows, eyelashes, teeth, tongue) and given random poses:
   vertex is an original vertex and keeps its weight row exactly) or remeshed (`REMESH_SHARE`,
   pymeshlab's isotropic explicit remeshing to one of `REMESH_LEVELS`; each new vertex is bound to
   its closest point on the original triangles, and its row is the barycentric combination of the
-  triangle's rows). Both are computed once per part and level on anny's mean body and kept as a
+  triangle's rows). Both are computed once per part and level on the hm08 base mesh and kept as a
   binding (vertex triples, barycentric weights, new triangles) that any body shape reuses
   (`MeshVariants`), like an asset's .mhclo.
 
@@ -72,7 +72,7 @@ LICENCE = "CC0-1.0"  # MPFB2 base mesh, targets, rigs and weights in anny's whee
 GENERATED = True
 ATTRIBUTION = ""
 # Bumped whenever this module's output changes, so stale cache files are rebuilt.
-BUILDER_VERSION = 3
+BUILDER_VERSION = 4
 ANNY_VERSION = "0.6.2"
 # anny's run-time requirements besides torch and numpy, without warp-lang (NVIDIA Warp: a GPU skinning
 # kernel anny only imports when asked for skinning_method="warp_lbs"; this module asks for "lbs")
@@ -508,7 +508,7 @@ class RigModel:
     Attributes: rig (str); bone_names (B,) list; parents (B,) int64; weights (N,B) float64 dense rows
     of all N=19158 hm08 vertices (helpers included, rows sum to 1); faces (F,3) int64 triangles of the
     kept topology; parts (N,) int64 index into part_names (-1: helper without faces); part_names;
-    reference_rest (N,3) anny's mean body; variants (`MeshVariants`, may be shared between rigs).
+    reference_rest (N,3) the hm08 base mesh; variants (`MeshVariants`, may be shared between rigs).
     """
 
     def __init__(self, rig, anny_cache, variants=None):
@@ -556,9 +556,9 @@ class RigModel:
             raise ValueError(f"anny rig {rig}: {int((self.parts[used] < 0).sum())} vertices with faces lie "
                              f"outside the groups {list(BODY_PARTS)} of base.obj")
         self.local_change_labels = list(model.local_change_labels)
-        # anny's mean body (every phenotype value 0.5), on which part variants are computed
-        identity = np.tile(np.eye(4), (1, n_bones, 1, 1))
-        self.reference_rest = self.body({}, {}, identity)[0]
+        # the hm08 base mesh itself, on which part variants are computed: the same numbers for every rig
+        # (anny's compacted blendshapes differ between rigs by round-off, enough to change a remeshing)
+        self.reference_rest = read_obj(base_obj)[0] @ MAKEHUMAN_TO_ANNY.T
         self.variants = variants if variants is not None else MeshVariants()
 
     @staticmethod
@@ -910,39 +910,50 @@ def build(root, cache_dir, *, seed=0, limit=None, log=print):
     return sorted(entries, key=lambda e: e["id"])
 
 
-def render_characters(characters, path, *, frame=0):
-    """Write a PNG of each character at rest and in sampled pose `frame`, seen from the front (-y),
-    parts in their own colours, triangles drawn back to front and shaded by their normals (matplotlib).
-    characters : list of `Character`; path : output .png."""
+def render_characters(characters, path, *, frame=0, posed=True, edges=False, heights=(0.0, 1.0)):
+    """Write a PNG of each character at rest and (`posed`) in sampled pose `frame`, seen from the front
+    (-y), parts in their own colours, triangles drawn back to front and shaded by their normals
+    (matplotlib). characters : list of `Character`; path : output .png; edges : draw triangle edges;
+    heights : the band of the height (fractions, bottom to top) shown."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.collections import PolyCollection
 
-    figure, axes = plt.subplots(1, 2 * len(characters), figsize=(2.2 * 2 * len(characters), 4.4))
+    views = (False, True) if posed else (False,)
+    panels = []  # (title, points, faces, part of each face, x limits, z limits)
+    for character in characters:
+        for pose in views:
+            points = character.posed_vertices(frame) if pose and character.n_frames else character.vertices
+            low, high = points[:, 2].min(), points[:, 2].max()
+            shown = points[(points[:, 2] >= low + heights[0] * (high - low))
+                           & (points[:, 2] <= low + heights[1] * (high - low))]
+            title = f"pose {frame}" if pose else character.meta.get("source", "")
+            panels.append((title, points, character.faces, character.part_ids[character.faces[:, 0]],
+                           (shown[:, 0].min(), shown[:, 0].max()), (shown[:, 2].min(), shown[:, 2].max())))
+    height = 4.4 if posed else 3.0
+    widths = [(x[1] - x[0]) / (z[1] - z[0]) for *_, x, z in panels]
+    figure, axes = plt.subplots(1, len(panels), squeeze=False, figsize=(height * sum(widths) + 0.2, height),
+                                gridspec_kw={"width_ratios": widths})
     colours = plt.get_cmap("tab10")
-    for number, character in enumerate(characters):
-        for column, posed in enumerate((False, True)):
-            axis = axes[2 * number + column]
-            points = character.posed_vertices(frame) if posed and character.n_frames else character.vertices
-            triangles = points[character.faces]
-            normals = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
-            lengths = np.linalg.norm(normals, axis=1)
-            facing = -normals[:, 1] / np.maximum(lengths, 1e-12)  # towards the viewer at -y
-            order = np.argsort(-triangles[:, :, 1].mean(axis=1))  # far (large y) first
-            base = np.array([colours(p % 10)[:3] for p in character.part_ids[character.faces[order, 0]]])
-            shade = (0.35 + 0.65 * np.abs(facing[order]))[:, None]
-            axis.add_collection(PolyCollection(triangles[order][:, :, [0, 2]], facecolors=base * shade,
-                                               edgecolors="none"))
-            axis.set_xlim(points[:, 0].min(), points[:, 0].max())
-            axis.set_ylim(points[:, 2].min(), points[:, 2].max())
-            axis.set_aspect("equal")
-            axis.axis("off")
-            title = character.meta.get("source", "") if not posed else f"pose {frame}"
-            axis.set_title(title, fontsize=8)
+    for axis, (title, points, faces, face_parts, x_limits, z_limits) in zip(axes[0], panels, strict=True):
+        triangles = points[faces]
+        normals = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
+        facing = -normals[:, 1] / np.maximum(np.linalg.norm(normals, axis=1), 1e-12)  # towards -y
+        order = np.argsort(-triangles[:, :, 1].mean(axis=1))  # far (large y) first
+        base = np.array([colours(p % 10)[:3] for p in face_parts[order]])
+        shade = (0.35 + 0.65 * np.abs(facing[order]))[:, None]
+        axis.add_collection(PolyCollection(triangles[order][:, :, [0, 2]], facecolors=base * shade,
+                                           edgecolors=(0, 0, 0, 0.5) if edges else "none",
+                                           linewidths=0.15 if edges else 0.0))
+        axis.set_xlim(*x_limits)
+        axis.set_ylim(*z_limits)
+        axis.set_aspect("equal")
+        axis.axis("off")
+        axis.set_title(title, fontsize=8)
     figure.tight_layout()
-    figure.savefig(path, dpi=110)
+    figure.savefig(path, dpi=110 if not edges else 220)
     plt.close(figure)
 
 
