@@ -866,3 +866,14 @@ def test_a_weighted_run_preprocesses_only_the_characters_it_draws_and_the_tasks_
     assert hyper["max_generated_share"] == 0.0 and hyper["samples_per_epoch"] == 2
     assert metadata["training"]["data"]["train_characters"] == ["synthetic_1-0000000000000001-v1"]
     assert len(loop.LossLog(work / "log.csv", work / "curves.png").rows()) == 1
+
+    # the draw survives a resume: 1 epoch + resume + 1 epoch is the 2-epoch run, weights and all
+    weighted = [*trained, "--source-weights", "anny=0.5", "--samples-per-epoch", "3", "--train-seed", "7"]
+    straight, resumed = tmp_path / "straight", tmp_path / "resumed"
+    train.main(["skin", *weighted, "--epochs", "2", "--work-dir", str(straight)])
+    train.main(["skin", *weighted, "--epochs", "1", "--work-dir", str(resumed)])
+    train.main(["skin", *weighted, "--epochs", "2", "--work-dir", str(resumed), "--resume"])
+    (expected, epochs), (got, resumed_epochs) = _final_parameters(straight), _final_parameters(resumed)
+    assert epochs == resumed_epochs == 2
+    for name, value in expected.items():
+        assert torch.equal(value, got[name]), name
