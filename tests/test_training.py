@@ -798,6 +798,28 @@ def test_drawn_character_sampler_visits_every_variant_of_the_drawn_characters_an
     assert sorted(set(sum(shares, []))) == sorted(set(visited))
 
 
+def test_a_segmentation_run_draws_its_epochs_from_the_split_s_humanoids():
+    sources, generated = _fake_strata()
+    names = [f"c{i}-{i:016x}-v1" for i in range(len(sources))]
+    split = dataset.Split(
+        train=[Path(name + ".npz") for name in names],
+        validation=[],
+        test=[],
+        ids={name: name for name in names},
+        sources=dict(zip(names, sources, strict=True)),
+        generated=dict(zip(names, generated, strict=True)),
+        humanoid=frozenset(names[::2]),
+    )
+    options = ["--source-weights", "anny=0.5", "--samples-per-epoch", "300", "--epochs", "2"]
+    seg_draws = dataset.run_draws(config.parse(["seg", *options]), split)
+    skin_draws = dataset.run_draws(config.parse(["skin", *options]), split)
+    assert sorted(seg_draws) == sorted(skin_draws) == [1, 2]
+    assert all(i % 2 == 0 for draw in seg_draws.values() for i in draw)  # humanoids only
+    assert any(i % 2 for i in skin_draws[1])
+    assert np.mean([sources[i] == "anny" for i in seg_draws[1]]) == 0.5
+    assert dataset.run_draws(config.parse(["seg"]), split) == {}  # no sampling option: the old epoch
+
+
 def test_the_per_source_limit_keeps_a_seeded_spread_that_grows_by_inclusion():
     sources, _ = _fake_strata()
     small, large = (dataset.per_source_subset(sources, limit, seed=0) for limit in (20, 50))

@@ -71,7 +71,8 @@ class TrainConfig:
     max_generated_share : float or None
         Generated characters (index "generated": true) make at most this share of an epoch's draws.
     samples_per_epoch : int
-        Training characters drawn per epoch (0: as many as there are). With none of these three options
+        Training characters drawn per epoch (0: as many as there are; segmentation draws from the
+        split's humanoids). With none of these three options
         the epoch is the old one: every training mesh once, in DistributedSampler's seeded order; with
         any of them the epoch is `training.dataset.draw_epoch` (every mesh variant of each drawn
         character, in a seeded order), and only the characters some epoch of the run draws are

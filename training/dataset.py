@@ -173,6 +173,9 @@ class Split:
     sources, generated : dict
         {character name: its source (index entry "source"; "shared" for the shared folder's entries,
         which carry none)} and {character name: whether it is generated (index "generated")}.
+    humanoid : frozenset or None
+        Names of the characters the split file lists as humanoid (its "humanoid" list), None when it has
+        no such list: a segmentation run draws its epochs from these (the others give no sample).
     """
 
     train: list[Path]
@@ -181,6 +184,7 @@ class Split:
     ids: dict[str, str]
     sources: dict[str, str] = dataclasses.field(default_factory=dict)
     generated: dict[str, bool] = dataclasses.field(default_factory=dict)
+    humanoid: frozenset[str] | None = None
 
     def train_strata(self) -> tuple[list[str], list[str], list[bool]]:
         """(names, sources, generated) of the training characters, in split order."""
@@ -236,7 +240,11 @@ def load_split(config: TrainConfig) -> Split:
         resolved["validation"] = resolved["validation"][: config.limit]
     if not resolved["train"] or not resolved["validation"]:
         raise ValueError(f"{split_path} with {data_dir}: no training or validation characters")
-    return Split(**resolved, ids=ids, sources=sources, generated=generated)
+    humanoid = None
+    if "humanoid" in names:
+        humanoid_ids = set(names["humanoid"])
+        humanoid = frozenset(name for name, split_id in ids.items() if split_id in humanoid_ids)
+    return Split(**resolved, ids=ids, sources=sources, generated=generated, humanoid=humanoid)
 
 
 def per_source_subset(sources: list[str], limit: int, seed: int) -> np.ndarray:
@@ -365,23 +373,39 @@ def draw_epoch(
     return rng.permutation(order).astype(np.int64)
 
 
+def draw_pool(config: TrainConfig, split: Split) -> tuple[np.ndarray, list[str], list[bool]]:
+    """(indices into ``split.train`` (p,) int64, their sources, their generated flags) that a run's
+    epochs draw from: every training character, for segmentation only the split's humanoids (when the
+    split lists them; the others give no segmentation sample)."""
+    names, sources, generated = split.train_strata()
+    pool = np.arange(len(names), dtype=np.int64)
+    if config.task == "seg" and split.humanoid is not None:
+        pool = pool[np.array([name in split.humanoid for name in names], dtype=bool)]
+        if not len(pool):
+            raise ValueError("no humanoid training character in the split: nothing to segment")
+    return pool, [sources[i] for i in pool], [generated[i] for i in pool]
+
+
 def run_draws(config: TrainConfig, split: Split) -> dict[int, np.ndarray]:
-    """{epoch: `draw_epoch` indices into ``split.train``} of every epoch of the run (1 .. epochs); empty
-    when the run does not sample by source (every mesh once per epoch, the old behaviour)."""
+    """{epoch: `draw_epoch` indices into ``split.train``} of every epoch of the run (1 .. epochs), drawn
+    from `draw_pool`; empty when the run does not sample by source (every mesh once per epoch, the old
+    behaviour)."""
     if not config.samples_by_source:
         return {}
-    _, sources, generated = split.train_strata()
-    n_draws = config.samples_per_epoch or len(split.train)
+    pool, sources, generated = draw_pool(config, split)
+    n_draws = config.samples_per_epoch or len(pool)
     return {
-        epoch: draw_epoch(
-            sources,
-            generated,
-            n_draws,
-            config.training_seed,
-            epoch,
-            config.source_weights,
-            config.max_generated_share,
-        )
+        epoch: pool[
+            draw_epoch(
+                sources,
+                generated,
+                n_draws,
+                config.training_seed,
+                epoch,
+                config.source_weights,
+                config.max_generated_share,
+            )
+        ]
         for epoch in range(1, config.epochs + 1)
     }
 
@@ -447,11 +471,12 @@ def epoch_sampler(config: TrainConfig, context: DistributedContext, train_set: C
         return make_sampler(train_set, context, config.training_seed)
     split = load_split(config)
     draws = run_draws(config, split)
-    names, sources, generated = split.train_strata()
+    names, _, _ = split.train_strata()
     if context.is_main:
+        pool, sources, generated = draw_pool(config, split)
         shares = stratum_shares(sources, generated, config.source_weights, config.max_generated_share)
         described = {f"{s}{' (generated)' if g else ''}": round(v, 4) for (s, g), v in shares.items()}
-        n_draws = config.samples_per_epoch or len(names)
+        n_draws = config.samples_per_epoch or len(pool)
         print(f"each epoch draws {n_draws} training characters, by source: {described}", flush=True)
     return DrawnCharacterSampler(
         [group[0]["character"] for group in train_set.groups],
