@@ -398,3 +398,26 @@ def test_a_modal_skin_computes_on_a_worker_thread_and_writes_when_done(checkpoin
     for obj in meshes:
         np.testing.assert_allclose(bone_weights(obj)[0].sum(axis=1), 1.0, atol=1e-5, err_msg=obj.name)
     assert_same_user_state(user_state(armature), state)
+
+
+def test_a_part_rigged_to_its_own_armature_with_a_shared_bone_name_follows_the_skinned_one_only(
+    checkpoints, capfd
+):
+    """Quaternius' Cowboy hat and Goblin face come rigged to a one-bone armature of their own whose bone
+    shares a name with the body's: that modifier would read the new groups and move the part twice."""
+    armature, meshes = rigs.make_character()
+    hat_rig = rigs.make_armature("HatRig", bones={"head": ((0.0, 0.0, 1.9), (0.0, 0.0, 2.1), None, True)})
+    prop_rig = rigs.make_armature("PropRig", bones={"prop": ((0.0, 0.0, 1.9), (0.0, 0.0, 2.1), None, True)})
+    hat, other = meshes[0], meshes[1]
+    own = hat.modifiers.new(name="HatArmature", type="ARMATURE")
+    own.object = hat_rig
+    kept = other.modifiers.new(name="PropArmature", type="ARMATURE")
+    kept.object = prop_rig
+    rigs.select([*meshes, armature], armature)
+    assert bpy.ops.object.cagenet_skin() == {"FINISHED"}
+    output = capfd.readouterr().out
+    assert f"'{hat.name}' was also deformed by another armature through 'HatArmature' (HatRig)" in output
+    assert [m.object for m in hat.modifiers if m.type == "ARMATURE"] == [armature]
+    # an armature with none of the skinned bones' names cannot read the new groups: left as it was
+    assert [m.object for m in other.modifiers if m.type == "ARMATURE"] == [armature, prop_rig]
+    assert f"'{other.name}' was also deformed" not in output

@@ -476,7 +476,8 @@ class SkinRun:
             ]
             for obj, group_names, group_weights in plans:
                 scene_io.write_group_weights(obj, group_names, group_weights)
-                scene_io.ensure_armature_modifier(obj, armature)
+                conflicts = scene_io.conflicting_armature_modifiers(obj, armature, names)
+                scene_io.ensure_armature_modifier(obj, armature, replace=conflicts)
                 scene_io.parent_keep_transform(obj, armature)
         self.clock.close()
         report = self.report
@@ -508,6 +509,16 @@ def prepare_skin(armature, meshes, settings, progress=None):
         raise CageSkinError(f"Armature '{armature.name}' has no {kind}: enable Deform on the bones to skin")
     check_writable(meshes)
     meshes = check_meshes(meshes, report)
+    names = [bone.name for bone in bones]
+    for obj in meshes:
+        conflicts = scene_io.conflicting_armature_modifiers(obj, armature, names)
+        if conflicts:
+            others = ", ".join(f"'{m.name}' ({m.object.name})" for m in conflicts)
+            report.warnings.append(
+                f"'{obj.name}' was also deformed by another armature through {others}, which shares bone "
+                f"names with '{armature.name}' and would move it a second time with the new weights: it "
+                f"now follows '{armature.name}' only"
+            )
     return SkinRun(armature, bones, meshes, settings, report, progress)
 
 

@@ -176,8 +176,33 @@ def write_group_weights(obj, group_names, weights):
             group.add(members.tolist(), value, "REPLACE")
 
 
-def ensure_armature_modifier(obj, armature):
+def conflicting_armature_modifiers(obj, armature, bone_names):
+    """Armature modifiers of `obj` that point at another armature with a bone named like one of `bone_names`.
+
+    Such a modifier (a hat rigged to its own one-bone armature, both bones called 'Bone') would read the
+    vertex groups Skin writes for `armature` and move the mesh a second time.
+
+    Returns
+    -------
+    list of bpy.types.ArmatureModifier
+    """
+    names = set(bone_names)
+    return [
+        m
+        for m in obj.modifiers
+        if m.type == "ARMATURE"
+        and m.object is not None
+        and m.object != armature
+        and m.object.type == "ARMATURE"
+        and names.intersection(bone.name for bone in m.object.data.bones)
+    ]
+
+
+def ensure_armature_modifier(obj, armature, replace=()):
     """The object's Armature modifier pointed at `armature` (an existing one is reused, else one added first).
+
+    `replace`: modifiers of `obj` pointing at other armatures (`conflicting_armature_modifiers`); the first
+    is pointed at `armature` when the object has no modifier for it yet, and the others are removed.
 
     Returns
     -------
@@ -185,6 +210,11 @@ def ensure_armature_modifier(obj, armature):
     """
     modifiers = [m for m in obj.modifiers if m.type == "ARMATURE"]
     modifier = next((m for m in modifiers if m.object == armature), None)
+    replace = list(replace)
+    if modifier is None and replace:
+        modifier = replace.pop(0)
+    for other in replace:
+        obj.modifiers.remove(other)
     if modifier is None:
         modifier = next((m for m in modifiers if m.object is None), None)
     if modifier is None:
