@@ -955,6 +955,11 @@ def render_characters(characters, path, *, frame=0, posed=True, edges=False, hei
     figure.tight_layout()
     figure.savefig(path, dpi=110 if not edges else 220)
     plt.close(figure)
+    from PIL import Image
+
+    with Image.open(path) as image:  # 256 colours: a third of the size, no visible change here
+        palette = image.convert("RGB").quantize(256)
+    palette.save(path, optimize=True)
 
 
 def main(argv=None):
