@@ -306,3 +306,25 @@ def test_anny_dressed_body_wears_its_garments_on_the_body(game_engine):
         distance, _ = cKDTree(body).query(vertices[part_ids == part])
         assert np.median(distance) < 0.02 * height, part_names[part]
     np.testing.assert_allclose(weights.sum(axis=1), 1.0)
+
+
+def test_fetch_links_the_assets_and_installs_anny_only_when_missing(tmp_path, monkeypatch):
+    write_asset(tmp_path / "assets" / "base" / "clothes" / "tiny")
+    monkeypatch.setattr(source, "DEFAULT_ASSETS", tmp_path / "assets")
+    commands = []
+
+    def run(command, **kwargs):
+        commands.append(command)
+        return type("Finished", (), {"returncode": 0})()
+
+    monkeypatch.setattr(source.subprocess, "run", run)
+    monkeypatch.setattr(source, "anny_installed", lambda: True)
+    root = source.fetch(tmp_path / "downloads", log=lambda message: None)
+    assert root == tmp_path / "downloads" / "anny" and (root / "anny_cache").is_dir()
+    assert (root / "makehuman_assets" / "base" / "clothes").is_dir() and commands == []
+    monkeypatch.setattr(source, "anny_installed", lambda: False)
+    assert source.fetch(tmp_path / "downloads", log=lambda message: None) == root
+    assert [c[-1] for c in commands][0] == f"anny=={source.ANNY_VERSION}" and "--no-deps" in commands[0]
+    assert all("--constraint" in c for c in commands) and "warp-lang" not in " ".join(commands[1])
+    pins = (root / "constraints.txt").read_text().split()
+    assert [p.split("==")[0] for p in pins] == ["torch", "numpy"]
