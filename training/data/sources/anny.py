@@ -4,11 +4,12 @@
 
 Interface: `training.data.sources` (fetch, build, index entries). Each character is one random body of
 `anny` (NAVER's parametric MakeHuman body: gender, age, muscle, weight, height, proportions and a few of
-its local changes) on the full MakeHuman base mesh hm08 (`topology="makehuman-notongue"`), rigged with
-one of four MakeHuman rigs and the rig's own artist weights from MPFB2 (`RIGS`: `game_engine` 53 bones,
-`mixamo` 52, `cmu_mb` 31, and MakeHuman's 163-bone rig with its original painting
-`weights.makehuman.json`, not anny's re-baked default), dressed with CC0 MakeHuman assets (clothes,
-hair, eyebrows, eyelashes, teeth, tongue) and given random poses:
+its local changes, not those that move a whole body part) on the full MakeHuman base mesh hm08
+(`topology="makehuman-notongue"`), rigged with one of four MakeHuman rigs and the rig's own artist
+weights from MPFB2 (`RIGS`: `game_engine` 53 bones, `mixamo` 52, `cmu_mb` 31, and MakeHuman's
+163-bone rig with its original painting `weights.makehuman.json`, not anny's re-baked default),
+dressed with CC0 MakeHuman assets (clothes, hair, eyebrows, eyelashes, teeth, tongue) and given
+random poses:
 
 - helper geometry (tights, skirt, hair and teeth helpers, joint cubes) stays in anny's vertex array
   without faces; only vertices that some face uses are kept. Parts: `body`, `eye.L`, `eye.R` (the
@@ -24,7 +25,7 @@ hair, eyebrows, eyelashes, teeth, tongue) and given random poses:
   asset's .obj (polygons fanned into triangles);
 - poses: `FRAMES` frames of random joint rotations about each bone's head in its own frame (anny's
   "local-bone-world" deltas: identity is the rest pose), a uniformly random axis and an angle up to
-  `_pose_limits` (larger at shoulders, elbows, hips and knees, small in the spine and face, none at
+  `pose_limits` (larger at shoulders, elbows, hips and knees, small in the spine and face, none at
   the root); skinning matrices posed @ rest^-1 from anny's forward kinematics;
 - mesh variation: seeded shares of bodies have their large parts decimated (`DECIMATE_SHARE`, to one
   of `DECIMATE_LEVELS`: pymeshlab's quadric edge collapse without optimal placement, so every kept
