@@ -791,7 +791,7 @@ def make_character(rig_model, assets, rng, *, frames=FRAMES, identifier=""):
             "source": identifier,
             "importer": "training.data.sources.anny",
             "builder_version": BUILDER_VERSION,
-            "anny_version": importlib.metadata.version("anny"),
+            "anny_version": anny_version(),
             "rig": rig_model.rig,
             "topology": TOPOLOGY,
             "phenotype": phenotype,
@@ -822,6 +822,14 @@ def anny_installed():
     return importlib.util.find_spec("anny") is not None
 
 
+def anny_version():
+    """The installed anny's version string, or None when anny is not installed."""
+    try:
+        return importlib.metadata.version("anny")
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
 def fetch(downloads, log=print):
     """Install anny (pinned `ANNY_VERSION`) into this interpreter's environment when it is missing, with
     torch and numpy held at their installed versions, and prepare `downloads/anny/`:
@@ -841,7 +849,7 @@ def fetch(downloads, log=print):
             )
         assets.symlink_to(DEFAULT_ASSETS.resolve(), target_is_directory=True)
     if anny_installed():
-        log(f"anny: {importlib.metadata.version('anny')} already installed")
+        log(f"anny: {anny_version()} already installed")
         return root
     pins = [f"{name}=={importlib.metadata.version(name)}" for name in ("torch", "numpy")]
     constraints = root / "constraints.txt"
