@@ -25,11 +25,17 @@ INDEX_NAME = "index.json"
 DATA_ENV = "CAGENET_DATA"
 
 
+# where this workplace keeps the shared folder, for a clone that does not sit beside it (CI clones anywhere)
+WORKPLACE_DATA_DIR = Path("/work/shared/data/characters")
+
+
 def default_data_dir():
-    """The shared character folder: $CAGENET_DATA, else ../shared/data/characters beside the repo."""
+    """The shared character folder: $CAGENET_DATA, else ../shared/data/characters beside the repo, else
+    the workplace's /work/shared/data/characters; the folder beside the repo when none exists."""
     if os.environ.get(DATA_ENV):
         return Path(os.environ[DATA_ENV])
-    return Path(__file__).resolve().parents[2].parent / "shared" / "data" / "characters"
+    beside = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "characters"
+    return next((path for path in (beside, WORKPLACE_DATA_DIR) if path.is_dir()), beside)
 
 
 class Progress:
