@@ -42,7 +42,6 @@ import time
 from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_DATA_DIR = Path("/work/shared/data/characters")
 DATA_ENV = "CAGENET_DATA"
 IMPORTABLE_SUFFIXES = (".glb", ".gltf", ".fbx")
 NOT_IMPORTABLE_SUFFIXES = (".b3d",)
@@ -93,8 +92,14 @@ CHECKS = {
 
 
 def data_dir():
-    """The characters folder: $CAGENET_DATA, else /work/shared/data/characters (may not exist)."""
-    return Path(os.environ.get(DATA_ENV) or DEFAULT_DATA_DIR)
+    """The characters folder, by the training data's rule (`training.data.build.default_data_dir`:
+    $CAGENET_DATA, else ../shared/data/characters beside the repo, else /work/shared/data/characters);
+    it may not exist."""
+    if str(REPO_ROOT) not in sys.path:
+        sys.path.insert(0, str(REPO_ROOT))
+    from training.data.build import default_data_dir
+
+    return default_data_dir()
 
 
 def interleave_sources(paths):
@@ -806,7 +811,7 @@ def main(argv=None):
     parser.add_argument(
         "--data",
         default=str(data_dir()),
-        help=f"characters folder (default ${DATA_ENV} or {DEFAULT_DATA_DIR})",
+        help=f"characters folder (default ${DATA_ENV}, else the shared folder beside the repo)",
     )
     parser.add_argument("--only", default="", help="keep paths containing this substring (or regex)")
     parser.add_argument("--limit", type=int, default=0, help="check at most N files")
