@@ -7,10 +7,12 @@ from pathlib import Path
 
 import bpy
 import numpy as np
+import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow  # 13 s on an idle 2-core machine (the whole Knight re-rig); scripts/test.sh runs it
 def test_rig_knight_example_writes_blend_and_picture(tmp_path, checkpoints):
     skin_checkpoint, _ = checkpoints
     out = tmp_path / "example"
