@@ -224,9 +224,10 @@ def test_a_posed_armature_is_skinned_in_its_rest_pose_and_left_as_it_was(checkpo
     np.testing.assert_allclose(evaluated_world_vertices(sword), rest_vertices["Sword"], atol=1e-5)
 
 
-def test_an_animated_gltf_character_as_blenders_importer_leaves_it_is_skinned(checkpoints, tmp_path):
+def test_an_animated_gltf_character_as_blenders_importer_leaves_it_is_skinned(checkpoints, tmp_path, capfd):
+    """The issue's case: an animated .glb with IK pole targets, just imported, skinned with its pose kept."""
     bpy.data.objects.remove(bpy.data.objects["Cube"])
-    armature, _ = rigs.make_character()
+    armature, _ = rigs.make_character(bones={**rigs.CHARACTER_BONES, **rigs.POLE_TARGETS})
     rigs.pose_with_action(armature)
     path = tmp_path / "hero.glb"
     bpy.ops.export_scene.gltf(filepath=str(path), export_format="GLB")
@@ -243,10 +244,12 @@ def test_an_animated_gltf_character_as_blenders_importer_leaves_it_is_skinned(ch
     rigs.select([*meshes, armature], armature)
     assert bpy.ops.object.cagenet_skin() == {"FINISHED"}
     assert_same_user_state(user_state(armature), before)
+    assert "'PoleTarget.L', 'PoleTarget.R'" in capfd.readouterr().out  # skipped, with the one warning
     bones = [b.name for b in armature.data.bones]  # the importer marks every bone Deform
     for obj in meshes:
         weights = scene_io.read_group_weights(obj, bones)
         np.testing.assert_allclose(weights.sum(axis=1), 1.0, atol=1e-5, err_msg=obj.name)
+        assert not scene_io.read_group_weights(obj, list(rigs.POLE_TARGETS)).any(), obj.name
 
 
 def test_segment_reads_a_posed_rig_in_its_rest_pose_and_leaves_it_posed(checkpoints):
