@@ -260,6 +260,42 @@ def _relink_parents(parents, keep):
     return relinked
 
 
+def unit_box_character(*, vertices, faces, heads, tails, tails_imported, weights, pose_matrices, meta,
+                       **fields):
+    """A `Character` from world-space arrays, mapped into the unit box of its vertices.
+
+    vertices (n,3) float64 and faces (m,3) int64 in world space; heads, tails, tails_imported (B,3)
+    float64 world space; weights (n,B) rows summing to 1 (stored as float32); pose_matrices (K,B,4,4)
+    world-space skinning matrices (posed @ rest^-1; K may be 0); meta a dict. Every other `Character`
+    field passes through `fields`. Derived here, the same way for every loader: world_to_unit
+    (`unit_box_matrix`), the unit-space positions and skinning matrices, carries_weight (bones some
+    vertex weighs on), weld_index, and meta["world_longest_side"] and meta["signed_volume"].
+    """
+    world_to_unit = unit_box_matrix(vertices)
+    vertices_unit = transform_points(world_to_unit, vertices)
+    pose_matrices = np.asarray(pose_matrices, dtype=np.float64)
+    if len(pose_matrices):
+        pose_matrices = world_to_unit @ pose_matrices @ np.linalg.inv(world_to_unit)
+    return Character(
+        vertices=vertices_unit,
+        faces=faces,
+        heads=transform_points(world_to_unit, heads),
+        tails=transform_points(world_to_unit, tails),
+        tails_imported=transform_points(world_to_unit, tails_imported),
+        weights=weights.astype(np.float32),
+        carries_weight=(weights > 0).any(axis=0),
+        pose_matrices=pose_matrices,
+        world_to_unit=world_to_unit,
+        weld_index=weld_positions(vertices_unit),
+        meta={
+            **meta,
+            "world_longest_side": float(1.0 / world_to_unit[0, 0]),
+            "signed_volume": signed_volume(vertices_unit, faces),
+        },
+        **fields,
+    )
+
+
 def save_character(character, path):
     """Write `character` to `path` (.npz, compressed, no pickle)."""
     arrays = {name: np.asarray(getattr(character, name)) for name in _ARRAY_FIELDS}

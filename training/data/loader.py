@@ -28,13 +28,10 @@ from scipy.spatial import cKDTree
 
 from training.data.character import (
     LOADER_VERSION,
-    Character,
     derive_tails,
-    signed_volume,
     source_hash,
     transform_points,
-    unit_box_matrix,
-    weld_positions,
+    unit_box_character,
 )
 
 SUPPORTED_SUFFIXES = (".fbx", ".glb", ".gltf")
@@ -146,15 +143,10 @@ def read_scene(*, max_actions=16, frames_per_action=8):
     weights = _fill_unweighted(vertices, part_ids, weights, had_weight)
     weights /= weights.sum(axis=1, keepdims=True)
 
-    world_to_unit = unit_box_matrix(vertices)
     tails_derived_world, tail_derived = derive_tails(heads_world, tails_world, parents)
     action_names, pose_world, pose_action, pose_frame = _sample_actions(
         scene, armature, armature_rest, max_actions, frames_per_action
     )
-    unit_to_world = np.linalg.inv(world_to_unit)
-    pose_unit = world_to_unit @ pose_world @ unit_to_world if len(pose_world) else pose_world
-    vertices_unit = transform_points(world_to_unit, vertices)
-
     meta = {
         "loader_version": LOADER_VERSION,
         "blender_version": bpy.app.version_string,
@@ -162,32 +154,27 @@ def read_scene(*, max_actions=16, frames_per_action=8):
         "n_armatures": sum(o.type == "ARMATURE" for o in bpy.data.objects),
         "n_unweighted": int((~had_weight).sum()),
         "flipped_parts": flipped,
-        "world_longest_side": float(1.0 / world_to_unit[0, 0]),
-        "signed_volume": signed_volume(vertices_unit, faces),
         "notes": notes,
     }
-    return Character(
-        vertices=vertices_unit,
+    return unit_box_character(
+        vertices=vertices,
         faces=faces,
         part_ids=part_ids,
         part_names=[obj.name for obj, _ in parts],
         part_rigid_bone=np.array([-1 if b is None else b for _, b in parts], dtype=np.int64),
-        weights=weights.astype(np.float32),
+        weights=weights,
         unweighted=~had_weight,
         bone_names=bone_names,
-        heads=transform_points(world_to_unit, heads_world),
-        tails=transform_points(world_to_unit, tails_derived_world),
-        tails_imported=transform_points(world_to_unit, tails_world),
+        heads=heads_world,
+        tails=tails_derived_world,
+        tails_imported=tails_world,
         tail_derived=tail_derived,
         parents=parents,
         importer_deform=importer_deform,
-        carries_weight=(weights > 0).any(axis=0),
-        pose_matrices=pose_unit,
+        pose_matrices=pose_world,
         pose_action=pose_action,
         pose_frame=pose_frame,
         action_names=action_names,
-        world_to_unit=world_to_unit,
-        weld_index=weld_positions(vertices_unit),
         meta=meta,
     )
 

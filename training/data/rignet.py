@@ -26,14 +26,10 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from training.data.character import (
-    Character,
     derive_tails,
     save_character,
-    signed_volume,
     source_hash,
-    transform_points,
-    unit_box_matrix,
-    weld_positions,
+    unit_box_character,
 )
 
 RIGNET_LOADER_VERSION = 1
@@ -119,34 +115,29 @@ def load_rignet(obj_path, rig_info_path, *, source=None):
         _, nearest = cKDTree(vertices[donors]).query(vertices[~had_weight])
         weights[~had_weight] = weights[donors[nearest]]
     weights /= weights.sum(axis=1, keepdims=True)
-    world_to_unit = unit_box_matrix(vertices)
     # joints carry no tails: start from a tiny upward stub, which the child rule replaces
     stub = heads + np.array([0.0, 0.0, 1e-3 * float(np.ptp(vertices, axis=0).max())])
     tails, derived = derive_tails(heads, stub, parents)
-    vertices_unit = transform_points(world_to_unit, vertices)
     n_bones = len(names)
-    return Character(
-        vertices=vertices_unit,
+    return unit_box_character(
+        vertices=vertices,
         faces=faces,
         part_ids=np.zeros(len(vertices), dtype=np.int64),
         part_names=[Path(obj_path).stem],
         part_rigid_bone=np.array([-1], dtype=np.int64),
-        weights=weights.astype(np.float32),
+        weights=weights,
         unweighted=~had_weight,
         bone_names=names,
-        heads=transform_points(world_to_unit, heads),
-        tails=transform_points(world_to_unit, tails),
-        tails_imported=transform_points(world_to_unit, stub),
+        heads=heads,
+        tails=tails,
+        tails_imported=stub,
         tail_derived=derived,
         parents=parents,
         importer_deform=np.ones(n_bones, dtype=bool),
-        carries_weight=(weights > 0).any(axis=0),
         pose_matrices=np.zeros((0, n_bones, 4, 4)),
         pose_action=np.zeros(0, dtype=np.int64),
         pose_frame=np.zeros(0),
         action_names=[],
-        world_to_unit=world_to_unit,
-        weld_index=weld_positions(vertices_unit),
         meta={
             "source": source or Path(obj_path).name,
             "sha256": source_hash(obj_path) + source_hash(rig_info_path)[:16],
@@ -154,7 +145,6 @@ def load_rignet(obj_path, rig_info_path, *, source=None):
             "importer": "rignet",
             "n_unweighted": int((~had_weight).sum()),
             "flipped_parts": [],
-            "signed_volume": signed_volume(vertices_unit, faces),
             "notes": [],
         },
     )

@@ -37,15 +37,12 @@ from scipy.spatial import cKDTree
 from training.data.b3d import read_b3d
 from training.data.build import DATA_ENV, default_data_dir, summary
 from training.data.character import (
-    Character,
     derive_tails,
     load_character,
     save_character,
-    signed_volume,
     source_hash,
     transform_points,
-    unit_box_matrix,
-    weld_positions,
+    unit_box_character,
 )
 from training.data.seglabels import character_labels
 from training.data.split import family_of
@@ -166,32 +163,26 @@ def load_b3d_character(path, *, relative_path=None, frames=FRAMES):
     pose_world = np.array([swap @ scene.global_matrices(t)[bones] @ rest_inverse @ swap for t in sampled])
     pose_world = pose_world.reshape(len(sampled), n_bones, 4, 4)
 
-    world_to_unit = unit_box_matrix(vertices)
-    unit_to_world = np.linalg.inv(world_to_unit)
-    vertices_unit = transform_points(world_to_unit, vertices)
     names = _unique([scene.nodes[node].name for node in bones])
-    return Character(
-        vertices=vertices_unit,
+    return unit_box_character(
+        vertices=vertices,
         faces=faces.astype(np.int64),
         part_ids=np.zeros(n_vertices, dtype=np.int64),
         part_names=[scene.nodes[mesh.node].name],
         part_rigid_bone=np.array([-1], dtype=np.int64),
-        weights=weights.astype(np.float32),
+        weights=weights,
         unweighted=~had_weight,
         bone_names=names,
-        heads=transform_points(world_to_unit, heads),
-        tails=transform_points(world_to_unit, tails),
-        tails_imported=transform_points(world_to_unit, tails_imported),
+        heads=heads,
+        tails=tails,
+        tails_imported=tails_imported,
         tail_derived=tail_derived,
         parents=parents,
         importer_deform=np.ones(n_bones, dtype=bool),
-        carries_weight=(weights > 0).any(axis=0),
-        pose_matrices=world_to_unit @ pose_world @ unit_to_world,
+        pose_matrices=pose_world,
         pose_action=np.zeros(len(sampled), dtype=np.int64),
         pose_frame=np.asarray(sampled, dtype=np.float64),
         action_names=[timeline] if len(sampled) else [],
-        world_to_unit=world_to_unit,
-        weld_index=weld_positions(vertices_unit),
         meta={
             "source": relative_path or path.name,
             "sha256": source_hash(path),
@@ -201,8 +192,6 @@ def load_b3d_character(path, *, relative_path=None, frames=FRAMES):
             "animation_frames_fps": list(scene.animation) if scene.animation else None,
             "n_unweighted": int((~had_weight).sum()),
             "flipped_parts": [scene.nodes[mesh.node].name],
-            "world_longest_side": float(1.0 / world_to_unit[0, 0]),
-            "signed_volume": signed_volume(vertices_unit, faces),
             "load_seconds": round(time.perf_counter() - started, 3),
             "notes": notes,
         },

@@ -52,15 +52,11 @@ import numpy as np
 
 from training.data.build import summary
 from training.data.character import (
-    Character,
     derive_tails,
     load_character,
     save_character,
-    signed_volume,
     source_hash,
-    transform_points,
-    unit_box_matrix,
-    weld_positions,
+    unit_box_character,
 )
 from training.data.seglabels import character_labels
 from training.data.spm import read_spm
@@ -380,10 +376,6 @@ def load_spm_character(path, *, relative_path=None, actions=None, frames_per_act
     tails_world = heads_world + axes * _bone_length(heads_world, parents, vertices)
     tails_derived, tail_derived = derive_tails(heads_world, tails_world, parents)
 
-    world_to_unit = unit_box_matrix(vertices)
-    unit_to_world = np.linalg.inv(world_to_unit)
-    pose_unit = world_to_unit @ skinning @ unit_to_world
-    vertices_unit = transform_points(world_to_unit, vertices)
     if root_bone is not None:
         still = np.abs(skinning[:, root_bone] - np.eye(4)).max()
         if still > 1e-4:
@@ -401,33 +393,28 @@ def load_spm_character(path, *, relative_path=None, actions=None, frames_per_act
                       for a in spm.armatures],
         "n_unweighted": int((~had_weight).sum()),
         "unweighted_rule": "root bone that moves least over the animation" if root_bone is not None else None,
-        "world_longest_side": float(1.0 / world_to_unit[0, 0]),
-        "signed_volume": signed_volume(vertices_unit, faces),
         "load_seconds": round(time.perf_counter() - started, 3),
         "notes": notes,
     }
-    return Character(
-        vertices=vertices_unit,
+    return unit_box_character(
+        vertices=vertices,
         faces=faces,
         part_ids=part_ids,
         part_names=part_names,
         part_rigid_bone=np.full(len(part_names), -1, dtype=np.int64),
-        weights=weights.astype(np.float32),
+        weights=weights,
         unweighted=~had_weight,
         bone_names=bone_names,
-        heads=transform_points(world_to_unit, heads_world),
-        tails=transform_points(world_to_unit, tails_derived),
-        tails_imported=transform_points(world_to_unit, tails_world),
+        heads=heads_world,
+        tails=tails_derived,
+        tails_imported=tails_world,
         tail_derived=tail_derived,
         parents=parents,
         importer_deform=np.array(importer_deform, dtype=bool),
-        carries_weight=(weights > 0).any(axis=0),
-        pose_matrices=pose_unit,
+        pose_matrices=skinning,
         pose_action=action_index,
         pose_frame=frames,
         action_names=action_names,
-        world_to_unit=world_to_unit,
-        weld_index=weld_positions(vertices_unit),
         meta=meta,
     )
 
