@@ -195,7 +195,7 @@ class TrainConfig:
         parser.add_argument(
             "--data-dir",
             type=Path,
-            help="character cache (python -m training.data.build); "
+            help="character cache (python -m training.data.build_all); "
             f"default $CAGENET_CHARACTER_CACHE or {default['data_dir']}",
         )
         parser.add_argument(
