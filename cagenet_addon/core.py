@@ -376,6 +376,17 @@ def object_weights_to_write(obj, names, weights, settings):
     return [names[j] for j in keep], np.ascontiguousarray(new[:, keep])
 
 
+def _finish(run):
+    """Close a run's clock and fill its report (objects, vertices, stage and total seconds); returns it."""
+    run.clock.close()
+    report = run.report
+    report.objects = [o.name for o in run.merged.objects]
+    report.n_vertices = len(run.merged.vertices)
+    report.stage_seconds = run.clock.seconds
+    report.seconds = time.perf_counter() - run.start
+    return report
+
+
 class SkinRun:
     """One Skin run between its three steps; made by `prepare_skin`.
 
@@ -479,13 +490,7 @@ class SkinRun:
                 conflicts = scene_io.conflicting_armature_modifiers(obj, armature, names)
                 scene_io.ensure_armature_modifier(obj, armature, replace=conflicts)
                 scene_io.parent_keep_transform(obj, armature)
-        self.clock.close()
-        report = self.report
-        report.objects = [o.name for o in merged.objects]
-        report.n_vertices = len(merged.vertices)
-        report.stage_seconds = self.clock.seconds
-        report.seconds = time.perf_counter() - self.start
-        return report
+        return _finish(self)
 
 
 def prepare_skin(armature, meshes, settings, progress=None):
@@ -616,13 +621,7 @@ class SegmentRun:
         ]
         for obj, face_label in zip(merged.objects, per_face, strict=True):
             scene_io.assign_face_labels(obj, face_label, materials)
-        self.clock.close()
-        report = self.report
-        report.objects = [o.name for o in merged.objects]
-        report.n_vertices = len(merged.vertices)
-        report.stage_seconds = self.clock.seconds
-        report.seconds = time.perf_counter() - self.start
-        return report
+        return _finish(self)
 
 
 def prepare_segment(meshes, settings, progress=None):
