@@ -44,6 +44,8 @@ _EXPORTS = {
     "UntrainedCheckpointWarning": "pipeline",
     "trained_cage_faces": "pipeline",
     "bones_outside_mesh": "pipeline",
+    "rigid_part_weights": "rigid",
+    "mesh_pieces": "rigid",
     "RIGGING_MAX_INFLUENCES": "pipeline",
     "RIGGING_PRUNE_THRESHOLD": "pipeline",
     "skinning_metrics": "metrics",

@@ -36,6 +36,7 @@ from .network import (
     skin_features,
 )
 from .operators import CageOperators
+from .rigid import rigid_part_weights
 from .skeleton import Skeleton
 from .specification import SEGMENT_LABELS
 
@@ -408,6 +409,7 @@ def skin_weights(
     cache_dir=None,
     checkpoint=None,
     distance_resolution: int | None = None,
+    rigid_parts: bool = False,
     return_info: bool = False,
 ):
     """(n,B) float32 skinning weights of every mesh vertex to every bone, rows >= 0 summing to 1.
@@ -443,8 +445,12 @@ def skin_weights(
     distance_resolution : int, optional
         Voxels along the cage's longest side for the volumetric bone distances. Default: the one the
         checkpoint was trained with, else features.DEFAULT_RESOLUTION.
+    rigid_parts : bool
+        Every separate piece whose weight is mostly on one bone follows that bone alone (a sword, a
+        helmet, a robot's plate; see `rigid.rigid_part_weights`), before the cap and the pruning.
     return_info : bool
-        Also return a dict: per-stage seconds under "seconds", cage facts, cache hit, part count.
+        Also return a dict: per-stage seconds under "seconds", cage facts, cache hit, part count, and
+        with `rigid_parts` the number of pieces and of rigid pieces ("pieces", "rigid_pieces").
 
     Returns
     -------
@@ -466,6 +472,8 @@ def skin_weights(
         )
     V_unit, F, ids, transform = _prepare(vertices, faces, part_ids, cage_faces, eps, stages)
     _check_limit_options(max_influences, prune_threshold)
+    if not isinstance(rigid_parts, (bool, np.bool_)):
+        raise ValueError(f"rigid_parts must be True or False, got {rigid_parts!r}")
     unit_skeleton = skeleton.transformed(transform)
     _refuse_bones_far_outside(unit_skeleton, V_unit)
     path = _resolve_checkpoint(checkpoint, DEFAULT_SKIN_CHECKPOINT, "skinning", "training/train_skin.py")
@@ -495,13 +503,23 @@ def skin_weights(
     stages.start("mapping")
     mesh_logits = _map_to_mesh(V_unit, cage, cage_logits)
     stages.start("postprocess")
+    weights = softmax_rows(mesh_logits)
+    rigid_info = {}
+    if rigid_parts:
+        weights, pieces = rigid_part_weights(V_unit, F, weights, part_ids=ids, return_pieces=True)
+        rigid_info = {"pieces": int(pieces["rigid"].size), "rigid_pieces": int(pieces["rigid"].sum())}
     weights = limit_influences(
-        softmax_rows(mesh_logits), max_influences=max_influences, prune_threshold=prune_threshold
+        weights, max_influences=max_influences, prune_threshold=prune_threshold
     ).astype(np.float32)
     stages.finish()
     if not return_info:
         return weights
-    info = {"seconds": stages.seconds, "checkpoint": str(path), **_cage_info(cage, operators, ids)}
+    info = {
+        "seconds": stages.seconds,
+        "checkpoint": str(path),
+        **_cage_info(cage, operators, ids),
+        **rigid_info,
+    }
     return weights, info
 
 
@@ -556,6 +574,8 @@ def segment(
     Parameters
     ----------
     vertices, faces, part_ids, cage_faces, progress, cache_dir, return_info : as in `skin_weights`.
+        A checkpoint with positions among its inputs (seg input "xyz_hks") takes +Z of `vertices` as
+        up: pass world space with the character standing along +Z (Blender's convention).
     eps : float
         Cage offset in unit-box units; the paper tests segmentation at 0.005.
     checkpoint : path, optional
@@ -581,9 +601,10 @@ def segment(
         cage_faces = trained_option(network.metadata, "cage_faces", DEFAULT_CAGE_FACES)
     cage, operators = _build_cage_and_operators(V_unit, F, cage_faces, eps, network.k, cache_dir, stages)
     stages.start("features")
-    hks = segmentation_features(operators)
+    # "xyz_hks" nets read the cage in the upright frame: up is +Z of the vertices given (world space)
+    features = segmentation_features(operators, cage.vertices, seg_input=network.seg_input)
     stages.start("network")
-    cage_logits = network(operators, hks)
+    cage_logits = network(operators, features)
     stages.start("mapping")
     mesh_logits = _map_to_mesh(V_unit, cage, cage_logits)
     stages.start("postprocess")

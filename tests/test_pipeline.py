@@ -329,3 +329,18 @@ def test_cage_budget_defaults_to_the_one_the_checkpoint_was_trained_with(mesh, t
         V, F, make_skeleton(), checkpoint=tmp_path / "skin600", eps=0.02, return_info=True
     )
     assert 0.5 * trained_with <= info["cage"]["faces"] <= 2 * trained_with
+
+
+def test_rigid_parts_is_rigid_part_weights_of_the_raw_weights(mesh, checkpoints, cache_dir, first_run):
+    from cagenet_engine.rigid import rigid_part_weights
+
+    V, F = mesh
+    weights, info = skin_weights(
+        V, F, make_skeleton(), checkpoint=checkpoints["skin"], cache_dir=cache_dir, rigid_parts=True,
+        return_info=True, **FAST,
+    )
+    expected, pieces = rigid_part_weights(V, F, first_run[0], return_pieces=True)
+    np.testing.assert_allclose(weights, expected, atol=1e-5)
+    assert info["pieces"] == pieces["rigid"].size and info["rigid_pieces"] == pieces["rigid"].sum()
+    with pytest.raises(ValueError, match="rigid_parts"):
+        skin_weights(V, F, make_skeleton(), checkpoint=checkpoints["skin"], rigid_parts="yes", **FAST)

@@ -1,0 +1,172 @@
+"""Rigid parts: a separate piece that mostly follows one bone follows that bone alone.
+
+Artists weight a sword, a helmet, a shield or a robot's plate to a single bone; smooth predicted weights
+bend such a piece where it crosses a joint. `rigid_part_weights` finds the pieces of a mesh (connected
+components after welding vertices that share a position, so a triangle soup or split seams give back the
+pieces a modeller made), judges a piece rigid when its predicted weight mass is concentrated on one
+bone, and gives every vertex of a rigid piece that bone alone.
+
+How a piece is judged (`dominant_share`): the area-weighted mean, over the piece's vertices, of the
+weight of the bone that carries most of the piece's weight. A body, a shirt, a skirt or long hair spans
+joints and shares its weight between bones; a prop held in a hand or a helmet on a head is mostly on
+one bone already. Two guards: pieces of fewer than RIGID_MIN_FACES faces are left as they are (a
+jittered soup's triangles do not weld, and none of them is a part a modeller made), and so is a piece
+covering more than RIGID_MAX_AREA of the surface (a body, even one that is mostly on its root bone).
+The thresholds were chosen on the validation characters with `scripts/rigid_parts_sweep.py`
+(docs/RESULTS.md, "Rigid parts"): among the 325 pieces of 8 or more faces of the 34 validation
+characters, the artists weighted 244 to one bone (95% or more of their weight); a predicted share of at
+least 0.5 finds them with precision 0.90 and recall 0.78.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from .mesh import validate_mesh
+
+# A piece whose dominant bone carries at least this share of its (area-weighted) weight is rigid.
+RIGID_SHARE = 0.5
+# Pieces with fewer faces are never made rigid (unwelded soup triangles, stray fragments).
+RIGID_MIN_FACES = 8
+# A piece covering more than this share of the mesh's surface is a body, never a rigid part.
+RIGID_MAX_AREA = 0.3
+# Vertices closer than this fraction of the mesh's longest side are one vertex when finding pieces
+# (Blender's Merge by Distance default is 1e-4 m, about 5e-5 of a 2 m character).
+WELD_FRACTION = 1e-5
+
+
+def mesh_pieces(vertices, faces, *, part_ids=None) -> np.ndarray:
+    """(n,) int64 piece of every vertex: connected components of the faces after welding positions.
+
+    Parameters
+    ----------
+    vertices : (n,3) float; faces : (m,3) int.
+    part_ids : (n,) int, optional
+        Vertices of different parts (objects) are never welded together, even where they touch.
+
+    Returns
+    -------
+    (n,) int64, pieces numbered 0..p-1 in order of their first vertex. A vertex in no face is a piece.
+    """
+    V, F = validate_mesh(vertices, faces, name="mesh")
+    n = len(V)
+    if n == 0:
+        return np.zeros(0, np.int64)
+    extent = float(np.ptp(V, axis=0).max()) if n > 1 else 0.0
+    cell = max(extent * WELD_FRACTION, np.finfo(np.float64).tiny)
+    keys = np.round((V - V.min(axis=0)) / cell).astype(np.int64)
+    if part_ids is not None:
+        ids = np.asarray(part_ids)
+        if ids.shape != (n,) or not np.issubdtype(ids.dtype, np.integer):
+            raise ValueError(f"part_ids must be an (n,) = ({n},) integer array, got {ids.dtype} {ids.shape}")
+        keys = np.column_stack([ids.astype(np.int64), keys])
+    _, welded = np.unique(keys, axis=0, return_inverse=True)
+    welded = welded.reshape(-1)
+    # Graph over vertices: face edges plus an edge from every vertex to its weld representative.
+    rows = np.concatenate([F[:, 0], F[:, 1], F[:, 2], np.arange(n)])
+    cols = np.concatenate([F[:, 1], F[:, 2], F[:, 0], n + welded])
+    size = n + int(welded.max()) + 1
+    graph = coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(size, size))
+    _, labels = connected_components(graph, directed=False)
+    _, pieces = np.unique(labels[:n], return_inverse=True)
+    order = np.full(int(pieces.max()) + 1, -1, np.int64)
+    first = np.unique(pieces, return_index=True)[1]
+    order[pieces[np.sort(first)]] = np.arange(len(first))
+    return order[pieces.reshape(-1)]
+
+
+def _vertex_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """(n,) float64: a third of the area of every face around each vertex."""
+    areas = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    return np.bincount(F.reshape(-1), np.repeat(areas / 3.0, 3), minlength=len(V))
+
+
+def dominant_share(weights, vertex_areas, pieces) -> tuple[np.ndarray, np.ndarray]:
+    """Per piece: its dominant bone and the share of its weight that bone carries.
+
+    Parameters
+    ----------
+    weights : (n,B) float, rows >= 0 summing to 1.
+    vertex_areas : (n,) float >= 0; a piece whose area is 0 is weighed by vertex count.
+    pieces : (n,) int in 0..p-1.
+
+    Returns
+    -------
+    bone : (p,) int64, the bone with the largest area-weighted weight sum over the piece.
+    share : (p,) float64 in [0, 1], that sum over the piece's total.
+    """
+    W = np.asarray(weights, dtype=np.float64)
+    pieces = np.asarray(pieces, dtype=np.int64)
+    n_pieces = int(pieces.max()) + 1 if len(pieces) else 0
+    area = np.asarray(vertex_areas, dtype=np.float64)
+    piece_area = np.bincount(pieces, area, minlength=n_pieces)
+    mass = np.where((piece_area > 0)[pieces], area, 1.0)
+    sums = np.zeros((n_pieces, W.shape[1]))
+    np.add.at(sums, pieces, W * mass[:, None])
+    bone = sums.argmax(axis=1)
+    total = sums.sum(axis=1)
+    share = np.divide(sums[np.arange(n_pieces), bone], total, out=np.zeros(n_pieces), where=total > 0)
+    return bone, share
+
+
+def rigid_part_weights(
+    vertices,
+    faces,
+    weights,
+    *,
+    part_ids=None,
+    share: float = RIGID_SHARE,
+    min_faces: int = RIGID_MIN_FACES,
+    max_area: float = RIGID_MAX_AREA,
+    return_pieces: bool = False,
+):
+    """(n,B) weights where every rigid piece follows its dominant bone alone.
+
+    Parameters
+    ----------
+    vertices : (n,3) float; faces : (m,3) int: the mesh the weights belong to.
+    weights : (n,B) float, rows >= 0 summing to 1 (e.g. `skin_weights`' output).
+    part_ids : (n,) int, optional: the object of every vertex (see `mesh_pieces`).
+    share : float in (0, 1]
+        A piece is rigid when its dominant bone carries at least this share of its weight.
+    min_faces : int >= 1
+        Pieces with fewer faces are left as they are.
+    max_area : float in (0, 1]
+        Pieces covering more than this share of the mesh's surface area are left as they are.
+    return_pieces : bool
+        Also return a dict: "pieces" (n,) piece of every vertex, "rigid" (p,) bool, "bone" (p,) int,
+        "share" (p,) float.
+
+    Returns
+    -------
+    (n,B) float32 rows summing to 1 (one-hot on rigid pieces, unchanged elsewhere), or (weights, info).
+    """
+    if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0.0 < share <= 1.0:
+        raise ValueError(f"share must be a number in (0, 1], got {share!r}")
+    if isinstance(min_faces, bool) or not isinstance(min_faces, (int, np.integer)) or min_faces < 1:
+        raise ValueError(f"min_faces must be an int >= 1, got {min_faces!r}")
+    if isinstance(max_area, bool) or not isinstance(max_area, (int, float)) or not 0.0 < max_area <= 1.0:
+        raise ValueError(f"max_area must be a number in (0, 1], got {max_area!r}")
+    V, F = validate_mesh(vertices, faces, name="mesh")
+    W = np.asarray(weights, dtype=np.float64)
+    if W.ndim != 2 or W.shape[0] != len(V) or W.shape[1] == 0:
+        raise ValueError(f"weights must have shape (n, B) = ({len(V)}, B >= 1), got {W.shape}")
+    if not np.isfinite(W).all() or (W < 0).any():
+        raise ValueError("weights must be finite and >= 0")
+    pieces = mesh_pieces(V, F, part_ids=part_ids)
+    n_pieces = int(pieces.max()) + 1 if len(pieces) else 0
+    areas = _vertex_areas(V, F)
+    bone, piece_share = dominant_share(W, areas, pieces)
+    piece_area = np.bincount(pieces, areas, minlength=n_pieces)
+    area_share = piece_area / piece_area.sum() if piece_area.sum() > 0 else np.ones(n_pieces)
+    face_count = np.bincount(pieces[F[:, 0]], minlength=n_pieces) if len(F) else np.zeros(n_pieces, int)
+    rigid = (piece_share >= share) & (face_count >= min_faces) & (area_share <= max_area)
+    out = W.astype(np.float32)
+    on_rigid = rigid[pieces]
+    out[on_rigid] = 0.0
+    out[np.flatnonzero(on_rigid), bone[pieces[on_rigid]]] = 1.0
+    if not return_pieces:
+        return out
+    return out, {"pieces": pieces, "rigid": rigid, "bone": bone, "share": piece_share}

@@ -1,0 +1,107 @@
+"""Choose the rigid-part share on stored weights: L1 and F1 with and without `rigid_part_weights`.
+
+Reads the clean-variant weights an evaluation run kept (`training/evaluate.py ... --out DIR` writes
+DIR/weights/<stem>-clean-<method>.npz) and the artist weights of the same characters from the cache, and
+prints, per share threshold, the mean L1 / F1 over hard-surface and organic characters and how many
+vertices changed. No network runs here: the sweep takes seconds.
+
+    .venv/bin/python scripts/rigid_parts_sweep.py --eval out/eval_val34 --subset validation
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from cagenet_engine import metrics
+from cagenet_engine.rigid import rigid_part_weights
+from training.data.character import load_character
+from training.evaluation.measure import split_characters
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--eval", type=Path, required=True, help="an evaluate.py --out folder")
+    parser.add_argument("--subset", default="validation")
+    parser.add_argument("--cache", type=Path, default=ROOT / "out" / "characters")
+    parser.add_argument("--split", type=Path, default=ROOT / "training" / "split.json")
+    parser.add_argument("--method", default="ours")
+    parser.add_argument("--shares", default="0.5,0.6,0.7,0.8,0.9,0.95")
+    parser.add_argument("--max-area", type=float, default=0.3, help="largest piece area share made rigid")
+    args = parser.parse_args(argv)
+    shares = [float(s) for s in args.shares.split(",")]
+    characters, split = split_characters(args.cache, args.split, args.subset)
+    hard = set(split.get("hard_surface", []))
+    rows = []
+    for relative_path, cache_file in characters:
+        path = args.eval / "weights" / f"{Path(relative_path).stem}-clean-{args.method}.npz"
+        if not path.is_file():
+            continue
+        character = load_character(cache_file)
+        _, deform = character.skeleton(deform_only=True)
+        target = character.weights[:, deform].astype(np.float64)
+        with np.load(path) as stored:
+            predicted = stored["weights"].astype(np.float64)
+        base = metrics.skinning_metrics(predicted, target)
+        # How rigid the artist made the pieces: share of the artist's own dominant bone.
+        _, truth = rigid_part_weights(
+            character.vertices, character.faces, target, part_ids=character.part_ids, return_pieces=True
+        )
+        row = {
+            "name": relative_path,
+            "hard": relative_path in hard,
+            "base": base,
+            "pieces": int(truth["rigid"].size),
+            "artist_rigid": int(truth["rigid"].sum()),
+        }
+        for share in shares:
+            rigid, info = rigid_part_weights(
+                character.vertices,
+                character.faces,
+                predicted,
+                part_ids=character.part_ids,
+                share=share,
+                max_area=args.max_area,
+                return_pieces=True,
+            )
+            m = metrics.skinning_metrics(rigid, target)
+            changed = float(info["rigid"][info["pieces"]].mean())
+            row[share] = (m["l1"], m["f1"], changed, int(info["rigid"].sum()))
+        rows.append(row)
+        print(
+            f"{relative_path:70s} hard={row['hard']!s:5s} pieces={row['pieces']:4d} artist-rigid="
+            f"{row['artist_rigid']:4d} L1 {base['l1']:.3f} -> "
+            + " ".join(f"{s}:{row[s][0]:.3f}/{row[s][2]:.2f}" for s in shares),
+            flush=True,
+        )
+    print()
+    print(
+        "| characters | n | base L1 | base F1 | "
+        + " | ".join(f"share {s}: L1 / F1 / rigid verts" for s in shares)
+        + " |"
+    )
+    print("|---" * (4 + len(shares)) + "|")
+    for label, keep in (("hard-surface", True), ("organic", False), ("all", None)):
+        chosen = [r for r in rows if keep is None or r["hard"] == keep]
+        if not chosen:
+            continue
+        cells = [
+            f"{np.mean([r['base']['l1'] for r in chosen]):.3f}",
+            f"{np.mean([r['base']['f1'] for r in chosen]):.3f}",
+        ]
+        for s in shares:
+            cells.append(
+                f"{np.mean([r[s][0] for r in chosen]):.3f} / {np.mean([r[s][1] for r in chosen]):.3f} / "
+                f"{np.mean([r[s][2] for r in chosen]):.2f}"
+            )
+        print(f"| {label} | {len(chosen)} | " + " | ".join(cells) + " |")
+
+
+if __name__ == "__main__":
+    main()
