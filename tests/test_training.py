@@ -155,6 +155,13 @@ def data_arguments(cache):
 # losses
 
 
+def test_a_rounding_negative_in_the_target_keeps_the_loss_finite():
+    # The NaN training loss of the first enlarged-data run: one anny body's row held -1.7e-19.
+    target = torch.tensor([[0.5, 0.5, -1.7e-19], [1.0, 0.0, 0.0]], dtype=torch.float64)
+    terms = losses.skinning_loss(torch.zeros(2, 3, dtype=torch.float64), target)
+    assert torch.isfinite(terms["loss"]) and torch.isfinite(terms["kl"])
+
+
 def test_kl_is_zero_at_the_target_and_lp_is_smallest_for_one_hot_rows():
     target = torch.tensor([[0.7, 0.2, 0.1], [0.1, 0.1, 0.8]], dtype=torch.float64)
     terms = losses.skinning_loss(target.log(), target, lp_weight=0.0)

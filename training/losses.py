@@ -89,6 +89,9 @@ def skinning_loss(
             "mesh_logits and target must both be (r, B); "
             f"got {tuple(mesh_logits.shape)} and {tuple(target.shape)}"
         )
+    # Rounding leaves some artist rows with entries like -1.7e-19 (one anny MakeHuman body): xlogy of a
+    # negative is NaN, which made the logged loss NaN while the gradient stayed finite.
+    target = target.clamp(min=0.0)
     log_pred = functional.log_softmax(mesh_logits, dim=1)
     kl = (torch.xlogy(target, target) - target * log_pred).sum(dim=1).mean()
     predicted = log_pred.exp()
