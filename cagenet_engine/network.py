@@ -19,7 +19,9 @@ The DiffusionNet trunk (Sharp et al. 2022), on per-vertex features x (c, C_in):
     out = x @ last_lin.weight.T + last_lin.bias                                     (c, C_out)
 
 Models (`kind` in the checkpoint metadata):
-- "seg": trunk(HKS (c,16)) -> (c, 8) logits over SEGMENT_LABELS; width 64.
+- "seg": trunk(HKS (c,16)) -> (c, 8) logits over SEGMENT_LABELS; width 64. With the "xyz_hks" input
+  (metadata["input"]["vertex_features"] starts with UPRIGHT_FEATURE_NAMES) the trunk takes (c, 3 + 16):
+  the cage in the upright frame (`upright_positions`), then HKS.
 - "skin": skeleton-agnostic. trunk(vertex features (c, 22), see VERTEX_FEATURE_NAMES) -> embedding
   (c, E); then a head MLP shared by all (cage vertex, bone) pairs scores
   concat(embedding[i], pair_features[i, b]) (PAIR_FEATURE_NAMES) -> one logit: (c, B) logits for any B.
@@ -45,6 +47,8 @@ from .specification import (
     DISTANCE_PRIOR_FEATURE,
     MIN_DIFFUSION_TIME,
     CheckpointError,
+    seg_input_names,
+    seg_input_of,
 )
 
 _DISTANCE_FLOOR = 0.01
@@ -55,9 +59,70 @@ _HEAD_CHUNK_FLOATS = 2_000_000  # (c, bones per chunk, hidden) floats held at on
 # Input features (shared by training and inference)
 
 
-def segmentation_features(operators: CageOperators) -> np.ndarray:
-    """CageOperators -> (c,16) float64: HKS at HKS_TIMES, the segmentation net's input."""
-    return heat_kernel_signature(operators.evals, operators.evecs, HKS_TIMES)
+def upright_positions(cage_vertices, mass) -> np.ndarray:
+    """(c,3) float cage vertices, (c,) float vertex areas -> (c,3) float64 positions in the upright frame.
+
+    The frame the seg net's "xyz_hks" input sees, the same whatever translation, uniform scale and
+    rotation about +Z the input had (characters stand along +Z, as in Blender's world space):
+
+        h = max z - min z                        (the cage's height)
+        upright_z = (z - (max z + min z) / 2) / h       in [-0.5, 0.5]: the feet at -0.5, the top at 0.5
+        upright_x, upright_y = (x - x_c) / h, (y - y_c) / h
+
+    with (x_c, y_c) the area-weighted mean of the cage's x and y (`mass`, e.g. `CageOperators.mass`:
+    only its proportions matter). A rotation of the input about +Z rotates (upright_x, upright_y) by
+    the same angle, which is what the training's rotation augmentation draws.
+
+    Raises ValueError when the shapes disagree, the areas are not positive, or the cage is flat along z.
+    """
+    vertices = np.asarray(cage_vertices, dtype=np.float64)
+    mass = np.asarray(mass, dtype=np.float64)
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or mass.shape != (len(vertices),):
+        raise ValueError(
+            f"cage_vertices (c,3) and mass (c,): got shapes {vertices.shape} and {mass.shape}"
+        )
+    if not (np.all(np.isfinite(vertices)) and np.all(mass >= 0) and mass.sum() > 0):
+        raise ValueError("cage_vertices must be finite and mass non-negative with a positive sum")
+    low, high = vertices[:, 2].min(), vertices[:, 2].max()
+    height = high - low
+    if not height > 1e-9 * max(1.0, float(np.abs(vertices).max())):
+        raise ValueError(
+            "cage_vertices: the cage is flat along z; segmentation with positions needs a character "
+            "standing along +Z (Blender's up axis)"
+        )
+    centre = np.array([*(mass @ vertices[:, :2]) / mass.sum(), 0.5 * (low + high)])
+    return (vertices - centre) / height
+
+
+def segmentation_features(
+    operators: CageOperators, cage_vertices=None, *, seg_input: str = "hks"
+) -> np.ndarray:
+    """The seg net's input, in the order of `specification.SEG_INPUTS[seg_input]`.
+
+    Parameters
+    ----------
+    operators : CageOperators of the cage
+    cage_vertices : (c,3) float, the cage in any frame that differs from world space (z up) by a
+        translation and a uniform scale (the unit box, the world); needed by "xyz_hks" only
+    seg_input : "hks" (the shipped net) or "xyz_hks"
+
+    Returns
+    -------
+    (c,16) float64 HKS at HKS_TIMES, or (c,19) float64 `upright_positions` then HKS.
+    """
+    seg_input_names(seg_input)  # validates the name
+    hks = heat_kernel_signature(operators.evals, operators.evecs, HKS_TIMES)
+    if seg_input == "hks":
+        return hks
+    if cage_vertices is None:
+        raise ValueError(f"cage_vertices: seg input {seg_input!r} needs the cage's vertices (c,3)")
+    vertices = np.asarray(cage_vertices, dtype=np.float64)
+    if vertices.shape != (operators.n_vertices, 3):
+        raise ValueError(
+            f"cage_vertices: expected shape ({operators.n_vertices}, 3) to match the operators, "
+            f"got {vertices.shape}"
+        )
+    return np.concatenate([upright_positions(vertices, operators.mass), hks], axis=1)
 
 
 def bone_frames(skeleton: Skeleton) -> np.ndarray:
@@ -253,14 +318,32 @@ class _Network:
 
 
 class SegNet(_Network):
-    """Segmentation: CageOperators -> (c, 8) logits over pipeline.SEGMENT_LABELS (before mapping to mesh)."""
+    """Segmentation: CageOperators -> (c, 8) logits over pipeline.SEGMENT_LABELS (before mapping to mesh).
+
+    `seg_input` ("hks" or "xyz_hks") is read from the checkpoint's metadata["input"]["vertex_features"].
+    """
 
     kind = "seg"
 
-    def __call__(self, operators: CageOperators, hks: np.ndarray | None = None) -> np.ndarray:
-        """CageOperators[, (c,16) HKS (default: segmentation_features)] -> (c, n_classes) logits."""
+    def __init__(self, arrays: dict, metadata: dict, *, dtype=np.float64):
+        super().__init__(arrays, metadata, dtype=dtype)
+        self.seg_input = seg_input_of(metadata)
+
+    def features(self, operators: CageOperators, cage_vertices=None) -> np.ndarray:
+        """`segmentation_features` of this net's input: (c,16), or (c,19) from the cage's vertices."""
+        return segmentation_features(operators, cage_vertices, seg_input=self.seg_input)
+
+    def __call__(self, operators: CageOperators, features: np.ndarray | None = None) -> np.ndarray:
+        """CageOperators[, (c, C_in) `features` (default: HKS, for an "hks" net)] -> (c, n_classes) logits."""
         self._check_operators(operators)
-        return self.trunk(operators, segmentation_features(operators) if hks is None else hks)
+        if features is None:
+            if self.seg_input != "hks":
+                raise ValueError(
+                    f"features: a {self.seg_input!r} net needs segmentation_features(operators, "
+                    "cage_vertices, ...) (see SegNet.features)"
+                )
+            features = self.features(operators)
+        return self.trunk(operators, features)
 
 
 class SkinNet(_Network):

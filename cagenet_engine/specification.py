@@ -22,9 +22,17 @@ KINDS = ("seg", "skin", "skin_fixed")
 SEGMENT_LABELS = ("head", "torso", "upper_arm", "lower_arm", "hand", "upper_leg", "lower_leg", "foot")
 MIN_DIFFUSION_TIME = 1e-8
 
+HKS_FEATURE_NAMES = tuple(f"hks_{i}" for i in range(len(HKS_TIMES)))  # HKS at the default 16 times
+# cage vertex position in the upright frame (network.upright_positions): z up, unit height, centred
+UPRIGHT_FEATURE_NAMES = ("upright_x", "upright_y", "upright_z")
+# The seg net's inputs by name (metadata["input"]["vertex_features"] holds the names): HKS alone (the
+# shipped net), or upright positions then HKS (DiffusionNet's xyz input, made canonical up to a
+# rotation about +Z; training rotates about Z).
+SEG_INPUTS = {"hks": HKS_FEATURE_NAMES, "xyz_hks": UPRIGHT_FEATURE_NAMES + HKS_FEATURE_NAMES}
+
 VERTEX_FEATURE_NAMES = (
     ("x", "y", "z")  # cage vertex position in the operators' unit-sphere frame
-    + tuple(f"hks_{i}" for i in range(len(HKS_TIMES)))  # HKS at the default 16 times
+    + HKS_FEATURE_NAMES
     + ("bone_distance_min", "bone_distance_mean", "bone_distance_std")  # volumetric distance over bones
 )
 
@@ -57,15 +65,15 @@ DISTANCE_PRIOR_INITIAL_SCALE = 1.0 / 0.03
 # Architecture: defaults and parameter shapes
 
 
-def default_architecture(kind: str, *, n_fixed_bones: int | None = None) -> dict:
+def default_architecture(kind: str, *, n_fixed_bones: int | None = None, seg_input: str = "hks") -> dict:
     """The CageNet architecture of a model kind, as stored in checkpoint metadata["architecture"].
 
-    seg: width 64, 4 blocks, 16 HKS inputs, 8 classes. skin: width 128, 4 blocks, 22 vertex features,
-    embedding 64, head hidden (64, 64) over 14 pair features. skin_fixed: width 128, 4 blocks,
-    3 + B_fixed inputs, B_fixed outputs (`n_fixed_bones` required).
+    seg: width 64, 4 blocks, 8 classes, inputs SEG_INPUTS[seg_input] (16 HKS, or 3 + 16 with xyz).
+    skin: width 128, 4 blocks, 22 vertex features, embedding 64, head hidden (64, 64) over 14 pair
+    features. skin_fixed: width 128, 4 blocks, 3 + B_fixed inputs, B_fixed outputs (`n_fixed_bones` required).
     """
     if kind == "seg":
-        return {"trunk": _trunk(len(HKS_TIMES), 64, len(SEGMENT_LABELS)), "head": None}
+        return {"trunk": _trunk(len(seg_input_names(seg_input)), 64, len(SEGMENT_LABELS)), "head": None}
     if kind == "skin":
         return {
             "trunk": _trunk(len(VERTEX_FEATURE_NAMES), 128, 64),
@@ -136,10 +144,38 @@ def _mlp_shapes(prefix, sizes):
     return shapes
 
 
-def input_metadata(kind: str, *, k: int = 128, fixed_bone_names=None) -> dict:
-    """metadata["input"] of a kind: the feature names, eigenpairs k and HKS times of its inputs."""
+def seg_input_names(seg_input: str) -> tuple[str, ...]:
+    """The vertex feature names of a seg input ("hks" or "xyz_hks", `SEG_INPUTS`)."""
+    if seg_input not in SEG_INPUTS:
+        raise ValueError(f"seg_input: expected one of {tuple(SEG_INPUTS)}, got {seg_input!r}")
+    return SEG_INPUTS[seg_input]
+
+
+def seg_input_of(metadata: dict) -> str:
+    """The seg input ("hks" or "xyz_hks") whose names metadata["input"]["vertex_features"] lists.
+
+    Raises CheckpointError when the names are those of no seg input this code builds.
+    """
+    stored = list((metadata.get("input") or {}).get("vertex_features") or [])
+    for name, names in SEG_INPUTS.items():
+        if stored == list(names):
+            return name
+    raise CheckpointError(
+        f"metadata input vertex_features: the checkpoint was trained on {stored}, this code builds "
+        + " or ".join(str(list(names)) for names in SEG_INPUTS.values())
+        + "; retrain or use a matching version of the engine"
+    )
+
+
+def input_metadata(
+    kind: str, *, k: int = 128, fixed_bone_names=None, seg_input: str = "hks"
+) -> dict:
+    """metadata["input"] of a kind: the feature names, eigenpairs k and HKS times of its inputs.
+
+    `seg_input` ("hks" or "xyz_hks") picks the seg net's vertex features; other kinds ignore it.
+    """
     if kind == "seg":
-        vertex, pair = [f"hks_{i}" for i in range(len(HKS_TIMES))], []
+        vertex, pair = list(seg_input_names(seg_input)), []
     elif kind == "skin":
         vertex, pair = list(VERTEX_FEATURE_NAMES), list(PAIR_FEATURE_NAMES)
     elif kind == "skin_fixed":
@@ -164,7 +200,15 @@ def check_input_metadata(kind: str, metadata: dict) -> None:
     fixed = stored.get("fixed_bones") if kind == "skin_fixed" else None
     if kind == "skin_fixed" and not fixed:
         raise CheckpointError("metadata input: a skin_fixed checkpoint needs 'fixed_bones' (bone names)")
-    expected = input_metadata(kind, fixed_bone_names=fixed)
+    seg_input = seg_input_of(metadata) if kind == "seg" else "hks"
+    expected = input_metadata(kind, fixed_bone_names=fixed, seg_input=seg_input)
+    if kind == "seg":
+        in_features = (metadata.get("architecture") or {}).get("trunk", {}).get("in_features")
+        if in_features != len(expected["vertex_features"]):
+            raise CheckpointError(
+                f"architecture trunk in_features {in_features!r} does not match the "
+                f"{len(expected['vertex_features'])} vertex_features of seg input {seg_input!r}"
+            )
     for key in ("vertex_features", "pair_features"):
         if list(stored.get(key, [])) != expected[key]:
             raise CheckpointError(

@@ -19,6 +19,8 @@ import os
 from pathlib import Path
 from typing import ClassVar
 
+from cagenet_engine.specification import SEG_INPUTS
+
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_WORK_DIR = REPO_ROOT / "out" / "training"
 # Where `python -m training.data.build --cache out/characters` writes the character cache (out/ is
@@ -396,6 +398,12 @@ class SegConfig(TrainConfig):
         SegNet's trunk width (0: the architecture's default, 64).
     faces_per_step : int
         Stored faces used per step (0: all; preset).
+    seg_input : str
+        The net's input (`cagenet_engine.specification.SEG_INPUTS`): "hks" (HKS alone, the shipped net)
+        or "xyz_hks" (the cage in the upright frame, `network.upright_positions`, then HKS).
+    xyz_scale_jitter : float
+        With "xyz_hks", each step rotates the upright positions about +Z by a uniform random angle and
+        scales them by a uniform factor in [1 - jitter, 1 + jitter] (0: rotation only).
     """
 
     TASK: ClassVar[str] = "seg"
@@ -429,10 +437,16 @@ class SegConfig(TrainConfig):
     label_smoothing: float = 0.0
     width: int = 0
     faces_per_step: int | None = None
+    seg_input: str = "hks"
+    xyz_scale_jitter: float = 0.1
 
     def __post_init__(self):
         super().__post_init__()
         self.train_eps = tuple(self.train_eps)
+        if self.seg_input not in SEG_INPUTS:
+            raise ValueError(f"--seg-input must be one of {', '.join(SEG_INPUTS)}, got {self.seg_input!r}")
+        if not 0.0 <= self.xyz_scale_jitter < 1.0:
+            raise ValueError(f"--xyz-scale-jitter must lie in [0, 1) (0: off), got {self.xyz_scale_jitter}")
         if self.width < 0:
             raise ValueError(f"--width must be >= 1 (or 0 for the default), got {self.width}")
         if not 0.0 <= self.label_smoothing < 1.0:
@@ -467,6 +481,18 @@ class SegConfig(TrainConfig):
             "--width",
             type=int,
             help="trunk width of SegNet (0: the architecture's default, 64; the paper's)",
+        )
+        parser.add_argument(
+            "--seg-input",
+            choices=tuple(SEG_INPUTS),
+            help="the net's input: hks (HKS alone, as shipped) or xyz_hks (the cage's positions in the "
+            "upright frame, z up, unit height, then HKS; rotated about z each step)",
+        )
+        parser.add_argument(
+            "--xyz-scale-jitter",
+            type=float,
+            help=f"with xyz_hks, scale the positions by a random factor in [1 - J, 1 + J] each step "
+            f"(default {default['xyz_scale_jitter']}; 0: rotation only)",
         )
 
 

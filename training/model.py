@@ -57,6 +57,8 @@ from cagenet_engine.specification import (
     default_architecture,
     input_metadata,
     parameter_shapes,
+    seg_input_names,
+    seg_input_of,
 )
 
 
@@ -196,22 +198,33 @@ class DiffusionNet(nn.Module):
 
 
 class SegNet(nn.Module):
-    """Segmentation: (TorchOperators, HKS (c,16)) -> (c, 8) cage logits."""
+    """Segmentation: (TorchOperators, features (c, C_in)) -> (c, 8) cage logits.
+
+    `seg_input` names the features (`specification.SEG_INPUTS`): "hks" (c,16), or "xyz_hks" (c,19),
+    upright positions then HKS (`cagenet_engine.network.segmentation_features`).
+    """
 
     kind = "seg"
 
-    def __init__(self, architecture: dict | None = None, k: int = 128):
+    def __init__(self, architecture: dict | None = None, k: int = 128, seg_input: str = "hks"):
         super().__init__()
         self.k = int(k)
-        self.architecture = architecture or default_architecture(self.kind)
+        self.seg_input = str(seg_input)
+        self.architecture = architecture or default_architecture(self.kind, seg_input=self.seg_input)
+        in_features = int(self.architecture["trunk"]["in_features"])
+        if in_features != len(seg_input_names(self.seg_input)):
+            raise ValueError(
+                f"architecture: trunk in_features {in_features} does not match seg input "
+                f"{self.seg_input!r} ({len(seg_input_names(self.seg_input))} features)"
+            )
         self.trunk = DiffusionNet(self.architecture["trunk"])
 
     def input_metadata(self) -> dict:
-        return input_metadata(self.kind, k=self.k)
+        return input_metadata(self.kind, k=self.k, seg_input=self.seg_input)
 
-    def forward(self, ops: TorchOperators, hks: torch.Tensor) -> torch.Tensor:
+    def forward(self, ops: TorchOperators, features: torch.Tensor) -> torch.Tensor:
         _check_k(self, ops)
-        return self.trunk(ops, hks)
+        return self.trunk(ops, features)
 
 
 class SkinNet(nn.Module):
@@ -310,7 +323,7 @@ def model_from_metadata(metadata: dict) -> nn.Module:
     """A freshly initialised model of the kind and architecture in checkpoint `metadata`."""
     kind, architecture, k = metadata["kind"], metadata["architecture"], metadata["input"]["k"]
     if kind == "seg":
-        return SegNet(architecture, k=k)
+        return SegNet(architecture, k=k, seg_input=seg_input_of(metadata))
     if kind == "skin":
         return SkinNet(architecture, k=k)
     return FixedSkinNet(metadata["input"]["fixed_bones"], architecture, k=k)

@@ -1,9 +1,13 @@
 """The segmentation task: SegNet (8 humanoid labels), its loss, its validation and its parity check.
 
-Data: the humanoid characters of the character cache (those `training.data.seglabels` labels). Input:
-HKS of the cage at 16 times log-spaced in [0.01, 1]. Cage-offset augmentation: each training mesh has
-cages at every `train_eps` offset (paper 0.005, 0.01, 0.015, 0.02) and one of them is drawn per mesh per
-epoch; validation uses `test_eps` (0.005). Each training character gives its rest pose plus
+Data: the humanoid characters of the character cache (those `training.data.seglabels` labels). Input
+(``--seg-input``): HKS of the cage at 16 times log-spaced in [0.01, 1] ("hks"), or the cage's positions
+in the upright frame (z up, unit height, `cagenet_engine.network.upright_positions`) then HKS
+("xyz_hks"), both from `cagenet_engine.network.segmentation_features` as at inference; with positions
+each training step rotates them about +Z by a random angle and scales them by a random factor in
+[1 - xyz_scale_jitter, 1 + xyz_scale_jitter] (validation: neither). Cage-offset augmentation: each
+training mesh has cages at every `train_eps` offset (paper 0.005, 0.01, 0.015, 0.02) and one of them is
+drawn per mesh per epoch; validation uses `test_eps` (0.005). Each training character gives its rest pose plus
 `posed_variants` posed and wild-augmented copies.
 
 Loss: cross-entropy on faces (`training.losses.segmentation_loss`): cage logits mapped to mesh vertices
@@ -20,6 +24,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from cagenet_engine.network import segmentation_features
+from cagenet_engine.specification import UPRIGHT_FEATURE_NAMES, default_architecture
 from training import dataset
 from training.config import SegConfig
 from training.dataset import CageSampleDataset, mesh_logits, mesh_logits_numpy
@@ -45,17 +51,16 @@ def training_groups(records: list[dict]) -> list[list[dict]]:
 
 
 def build_model(config: SegConfig):
-    """A freshly initialised SegNet of trunk width `config.width` (`seg_architecture`)."""
+    """A freshly initialised SegNet of trunk width `config.width` on input `config.seg_input`."""
     from training.model import SegNet
 
-    return SegNet(seg_architecture(config.width), k=config.k)
+    return SegNet(seg_architecture(config.width, config.seg_input), k=config.k, seg_input=config.seg_input)
 
 
-def seg_architecture(width: int) -> dict:
-    """SegNet's architecture dict: the default one, or with trunk width (and MLP hidden sizes) `width`."""
-    from cagenet_engine.specification import default_architecture
-
-    architecture = default_architecture("seg")
+def seg_architecture(width: int, seg_input: str = "hks") -> dict:
+    """SegNet's architecture dict for `seg_input`: the default one, or with trunk width (and MLP hidden
+    sizes) `width`."""
+    architecture = default_architecture("seg", seg_input=seg_input)
     if width:
         architecture["trunk"] = dict(architecture["trunk"], width=width, mlp_hidden=[width, width])
     return architecture
@@ -67,10 +72,41 @@ def _face_batch(face_rows: np.ndarray, chosen: np.ndarray):
     return rows.astype(np.int64), inverse.reshape(-1, 3).astype(np.int64)
 
 
+def sample_features(sample: dict, seg_input: str) -> torch.Tensor:
+    """(c, C_in) float tensor: the net's input on one sample's cage, computed once and kept in the sample.
+
+    "hks" is the HKS stored by the preprocessing; "xyz_hks" is `segmentation_features` of the sample's
+    operators and cage vertices (unit-box frame: the upright frame does not depend on it).
+    """
+    tensors = sample["tensors"]
+    if seg_input == "hks":
+        return tensors["hks"]
+    key = f"features_{seg_input}"
+    if key not in tensors:
+        features = segmentation_features(
+            sample["cage_operators"], sample["arrays"]["cage_vertices"], seg_input=seg_input
+        )
+        tensors[key] = torch.as_tensor(features, dtype=tensors["hks"].dtype, device=tensors["hks"].device)
+    return tensors[key]
+
+
+def rotate_upright(features: torch.Tensor, angle: float, scale: float = 1.0) -> torch.Tensor:
+    """(c, C_in) "xyz_hks" features with the upright positions (the first 3 columns) rotated by `angle`
+    radians about +Z and multiplied by `scale`; the other columns unchanged."""
+    cosine, sine = float(np.cos(angle)) * scale, float(np.sin(angle)) * scale
+    rotation = features.new_tensor([[cosine, -sine, 0.0], [sine, cosine, 0.0], [0.0, 0.0, scale]])
+    n = len(UPRIGHT_FEATURE_NAMES)
+    return torch.cat([features[:, :n] @ rotation.T, features[:, n:]], dim=1)
+
+
 def step_loss_factory(config: SegConfig, device: torch.device):
-    """The per-sample training step: forward on the cage, P rows of the drawn faces, face cross-entropy."""
+    """The per-sample training step: forward on the cage, P rows of the drawn faces, face cross-entropy.
+
+    With positions among the inputs, a random rotation about +Z and scale (`rotate_upright`) per step.
+    """
     per_step = int(config.faces_per_step)
     label_smoothing = float(config.label_smoothing)
+    seg_input, jitter = config.seg_input, float(config.xyz_scale_jitter)
 
     def step_loss(model, sample, rng):
         arrays, tensors = sample["arrays"], sample["tensors"]
@@ -81,7 +117,12 @@ def step_loss_factory(config: SegConfig, device: torch.device):
             else np.sort(rng.choice(n_faces, size=per_step, replace=False))
         )
         rows, faces = _face_batch(arrays["face_rows"], chosen)
-        cage_logits = model(sample["operators"], tensors["hks"])
+        features = sample_features(sample, seg_input)
+        if seg_input != "hks":
+            angle = rng.uniform(0.0, 2.0 * np.pi)
+            scale = rng.uniform(1.0 - jitter, 1.0 + jitter) if jitter else 1.0
+            features = rotate_upright(features, angle, scale)
+        cage_logits = model(sample["operators"], features)
         return segmentation_loss(
             mesh_logits(sample, rows, cage_logits),
             torch.as_tensor(faces, device=device),
@@ -96,7 +137,7 @@ def step_loss_factory(config: SegConfig, device: torch.device):
 def predict_faces(model, sample) -> np.ndarray:
     """(m_s,) int64 predicted label of each stored face (eval mode)."""
     model.eval()
-    logits = model(sample["operators"], sample["tensors"]["hks"])
+    logits = model(sample["operators"], sample_features(sample, model.seg_input))
     vertex_logits = mesh_logits(sample, np.arange(len(sample["arrays"]["rows"])), logits)
     faces = torch.as_tensor(sample["arrays"]["face_rows"], device=logits.device)
     return faces_from_vertex_logits(vertex_logits, faces).argmax(dim=1).cpu().numpy()
@@ -132,9 +173,12 @@ def parity(model, checkpoint_path: Path, val_set: CageSampleDataset) -> dict:
     sample = val_set[0]
     model.eval()
     with torch.no_grad():
-        torch_logits = model(sample["operators"], sample["tensors"]["hks"]).double().cpu().numpy()
-    numpy_logits = NumpySegNet.from_checkpoint(checkpoint_path)(
-        sample["cage_operators"], sample["arrays"]["hks"]
+        features = sample_features(sample, model.seg_input)
+        torch_logits = model(sample["operators"], features).double().cpu().numpy()
+    numpy_net = NumpySegNet.from_checkpoint(checkpoint_path)
+    numpy_logits = numpy_net(
+        sample["cage_operators"],
+        numpy_net.features(sample["cage_operators"], sample["arrays"]["cage_vertices"]),
     )
     faces = sample["arrays"]["face_rows"]
     torch_faces = mesh_logits_numpy(sample, torch_logits)[faces].mean(axis=1).argmax(axis=1)

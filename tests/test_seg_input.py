@@ -1,0 +1,221 @@
+"""The seg net's inputs: HKS alone (the shipped net) or upright positions + HKS ("xyz_hks").
+
+The upright frame's invariants (translation, uniform scale, rotation about +Z), the feature function
+that training and inference share, checkpoints that name their input, the shipped HKS net unchanged
+(a regression array computed before the option existed), and a small xyz training run.
+"""
+
+import json
+
+import numpy as np
+import pytest
+from test_operators import perturbed_sphere
+
+from cagenet_engine import checkpoint as checkpoint_io
+from cagenet_engine import pipeline
+from cagenet_engine.network import SegNet, segmentation_features, upright_positions
+from cagenet_engine.operators import HKS_TIMES, CageOperators, heat_kernel_signature
+from cagenet_engine.specification import (
+    SEG_INPUTS,
+    CheckpointError,
+    default_architecture,
+    input_metadata,
+    seg_input_of,
+)
+
+K = 32
+
+
+def tall_sphere(seed=7, n=400):
+    """(c,3), (f,3): a bumpy closed surface taller along z than wide, off the origin."""
+    vertices, faces = perturbed_sphere(n, seed=seed)
+    return vertices * np.array([0.3, 0.3, 1.0]) + np.array([2.0, -1.0, 5.0]), faces
+
+
+def rotation_about_z(angle):
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def test_upright_positions_span_unit_height_and_follow_rotations_about_z_only():
+    vertices, faces = tall_sphere()
+    mass = CageOperators.compute(vertices, faces, k=K).mass
+    upright = upright_positions(vertices, mass)
+    assert upright[:, 2].min() == pytest.approx(-0.5, abs=1e-12)
+    assert upright[:, 2].max() == pytest.approx(0.5, abs=1e-12)
+    assert mass @ upright[:, :2] == pytest.approx(np.zeros(2), abs=1e-12)  # area-weighted centre
+    # translation and uniform scale change nothing (the unit box and world space give the same input)
+    moved = upright_positions(3.5 * vertices + np.array([-4.0, 9.0, 0.25]), 2.0 * mass)
+    np.testing.assert_allclose(moved, upright, atol=1e-12)
+    # a rotation about +Z rotates x and y by the same angle (what the training augmentation draws)
+    rotation = rotation_about_z(0.7)
+    turned = upright_positions(vertices @ rotation.T, mass)
+    np.testing.assert_allclose(turned, upright @ rotation.T, atol=1e-12)
+    # a rotation about x (another up) does not: the frame is not rotation-invariant
+    tipped = upright_positions(vertices[:, [0, 2, 1]], mass)
+    assert np.abs(tipped - upright).max() > 0.1
+
+
+def test_upright_positions_refuse_flat_cages_and_bad_shapes():
+    vertices, faces = tall_sphere()
+    mass = np.ones(len(vertices))
+    flat = vertices.copy()
+    flat[:, 2] = 1.0
+    with pytest.raises(ValueError, match="flat along z"):
+        upright_positions(flat, mass)
+    with pytest.raises(ValueError, match=r"\(c,3\) and mass \(c,\)"):
+        upright_positions(vertices, mass[:-1])
+    with pytest.raises(ValueError, match="non-negative"):
+        upright_positions(vertices, -mass)
+
+
+def test_segmentation_features_by_input_name():
+    vertices, faces = tall_sphere()
+    operators = CageOperators.compute(vertices, faces, k=K)
+    hks = heat_kernel_signature(operators.evals, operators.evecs, HKS_TIMES)
+    np.testing.assert_array_equal(segmentation_features(operators), hks)
+    both = segmentation_features(operators, vertices, seg_input="xyz_hks")
+    assert both.shape == (len(vertices), len(SEG_INPUTS["xyz_hks"])) == (len(vertices), 19)
+    np.testing.assert_array_equal(both[:, :3], upright_positions(vertices, operators.mass))
+    np.testing.assert_array_equal(both[:, 3:], hks)
+    with pytest.raises(ValueError, match="needs the cage's vertices"):
+        segmentation_features(operators, seg_input="xyz_hks")
+    with pytest.raises(ValueError, match=r"expected shape \(400, 3\)"):
+        segmentation_features(operators, vertices[:-1], seg_input="xyz_hks")
+    with pytest.raises(ValueError, match="seg_input: expected one of"):
+        segmentation_features(operators, vertices, seg_input="xyz")
+
+
+# The shipped seg net's logits at five vertices of tall_sphere(), computed with k=128 by the engine
+# before the xyz input existed (commit 23b34d4): the shipped HKS net must keep giving them.
+SHIPPED_VERTICES = [0, 57, 123, 250, 399]
+SHIPPED_LOGITS = np.array(
+    [
+        [9.209729, 0.687634, 1.904661, -2.269644, -4.193465, -1.325733, -2.32916, -2.932999],
+        [7.942618, 1.388037, 2.490715, -1.337925, -3.933203, -0.769167, -2.667337, -4.068686],
+        [10.057251, 0.553834, 0.875986, -4.177797, -3.677122, -1.666487, -2.533589, -1.285685],
+        [9.374041, -0.193542, 1.15861, -2.745532, -3.529245, -1.681211, -1.681893, -1.489597],
+        [10.315947, -0.060961, 2.097517, -1.788464, -4.44871, -1.648168, -2.133251, -2.87663],
+    ]
+)
+
+
+def test_the_shipped_hks_net_loads_as_hks_and_gives_the_logits_it_gave():
+    net = SegNet.from_checkpoint(pipeline.DEFAULT_SEG_CHECKPOINT)
+    assert net.seg_input == "hks" and seg_input_of(net.metadata) == "hks"
+    vertices, faces = perturbed_sphere(400, seed=7)
+    vertices = vertices * np.array([0.3, 0.3, 1.0])  # the cage the regression array was computed on
+    operators = CageOperators.compute(vertices, faces, k=net.k)
+    logits = net(operators)
+    np.testing.assert_allclose(logits[SHIPPED_VERTICES], SHIPPED_LOGITS, atol=1e-4)
+    np.testing.assert_array_equal(net(operators, net.features(operators, vertices)), logits)
+
+
+def _metadata(seg_input, **changes):
+    metadata = {
+        "format_version": checkpoint_io.FORMAT_VERSION,
+        "kind": "seg",
+        "architecture": default_architecture("seg", seg_input=seg_input),
+        "input": input_metadata("seg", k=K, seg_input=seg_input),
+        "training": {},
+        "metrics": {},
+    }
+    metadata.update(changes)
+    return metadata
+
+
+def test_checkpoints_name_their_seg_input_and_mismatches_are_refused():
+    torch = pytest.importorskip("torch")
+    model = pytest.importorskip("training.model")
+    assert default_architecture("seg", seg_input="xyz_hks")["trunk"]["in_features"] == 19
+    assert input_metadata("seg", seg_input="xyz_hks")["vertex_features"][:3] == [
+        "upright_x", "upright_y", "upright_z"
+    ]
+    arrays = {
+        name: tensor.numpy()
+        for name, tensor in model.SegNet(k=K, seg_input="xyz_hks").state_dict().items()
+    }
+    checkpoint_io.validate_checkpoint(arrays, _metadata("xyz_hks"))
+    hks_inputs = _metadata("xyz_hks", input=input_metadata("seg", k=K))  # names of 16, trunk of 19
+    with pytest.raises(CheckpointError, match="in_features 19 does not match the 16"):
+        checkpoint_io.validate_checkpoint(arrays, hks_inputs)
+    unknown = _metadata("xyz_hks")
+    unknown["input"]["vertex_features"] = ["x", "y", "z"] + unknown["input"]["vertex_features"][3:]
+    with pytest.raises(CheckpointError, match="trained on .*'x', 'y', 'z'"):
+        checkpoint_io.validate_checkpoint(arrays, unknown)
+    with pytest.raises(ValueError, match="does not match seg input 'hks'"):
+        model.SegNet(default_architecture("seg", seg_input="xyz_hks"), k=K, seg_input="hks")
+    del torch
+
+
+def test_an_xyz_checkpoint_runs_in_numpy_like_torch_and_segment_reads_world_up(tmp_path, monkeypatch):
+    monkeypatch.setenv("CAGENET_MVC_BACKEND", "numpy")  # no numba compilation in a unit test
+    torch = pytest.importorskip("torch")
+    model = pytest.importorskip("training.model")
+    torch.manual_seed(0)
+    net = model.SegNet(k=K, seg_input="xyz_hks").double().eval()
+    path = tmp_path / "seg_xyz"
+    model.export_checkpoint(net.float(), path, {"training": {"smoke": True}})
+    numpy_net = SegNet.from_checkpoint(path)
+    assert numpy_net.seg_input == "xyz_hks"
+    vertices, faces = tall_sphere()
+    operators = CageOperators.compute(vertices, faces, k=K)
+    features = numpy_net.features(operators, vertices)
+    with torch.no_grad():
+        torch_logits = net.double()(
+            model.TorchOperators.from_numpy(operators, dtype=torch.float64),
+            torch.as_tensor(features, dtype=torch.float64),
+        ).numpy()
+    np.testing.assert_allclose(numpy_net(operators, features), torch_logits, atol=1e-5)
+    with pytest.raises(ValueError, match="'xyz_hks' net needs segmentation_features"):
+        numpy_net(operators)
+    # the pipeline hands the cage (unit box of the given vertices, z kept up) to the feature function:
+    # the mesh lying on its side (x and z swapped, a mirror of the same cage) gets other logits
+    mesh_vertices, mesh_faces = perturbed_sphere(200, seed=2)
+    mesh_vertices = mesh_vertices * np.array([0.3, 0.3, 1.0])
+    options = {"cage_faces": 200, "eps": 0.02, "checkpoint": path, "return_info": True}
+    _, upright = pipeline.segment(mesh_vertices, mesh_faces, **options)
+    _, lying = pipeline.segment(mesh_vertices[:, [2, 1, 0]], mesh_faces[:, ::-1], **options)
+    assert np.abs(lying["vertex_logits"] - upright["vertex_logits"]).max() > 1e-3
+
+
+def test_rotating_the_features_equals_the_features_of_the_rotated_cage():
+    torch = pytest.importorskip("torch")
+    seg_task = pytest.importorskip("training.tasks.seg")
+    vertices, faces = tall_sphere()
+    operators = CageOperators.compute(vertices, faces, k=K)
+    features = segmentation_features(operators, vertices, seg_input="xyz_hks")
+    rotation = rotation_about_z(2.1)
+    turned = seg_task.rotate_upright(torch.as_tensor(features), 2.1, scale=0.9).numpy()
+    expected = segmentation_features(operators, vertices @ rotation.T, seg_input="xyz_hks")
+    expected[:, :3] *= 0.9
+    np.testing.assert_allclose(turned, expected, atol=1e-12)
+
+
+def test_an_xyz_segmentation_run_records_its_input_and_matches_numpy(tmp_path):
+    pytest.importorskip("torch")
+    from test_training import TINY, data_arguments, write_cache
+
+    from training import config, train
+
+    with pytest.raises(ValueError, match="--xyz-scale-jitter must lie in"):
+        config.parse(["seg", "--seg-input", "xyz_hks", "--xyz-scale-jitter", "1.5"])
+    with pytest.raises(SystemExit):
+        config.parse(["seg", "--seg-input", "xyz"])
+    import os
+
+    os.environ.setdefault("CAGENET_MVC_BACKEND", "numpy")  # as test_training's cache fixture
+    data_dir, split = write_cache(tmp_path / "characters")
+    cache = {"data": data_dir, "split": split, "pre": tmp_path / "preprocess"}
+    work = tmp_path / "seg_xyz"
+    train.main(
+        ["seg", *data_arguments(cache), "--work-dir", str(work), "--seg-input", "xyz_hks",
+         "--train-eps", "0.02", "--test-eps", "0.02", "--posed-variants", "0", "--faces-per-step", "512",
+         "--epochs", "1", "--width", "16", *TINY]
+    )
+    metadata = json.loads((work / "seg.json").read_text())
+    assert metadata["input"]["vertex_features"] == list(SEG_INPUTS["xyz_hks"])
+    assert metadata["architecture"]["trunk"]["in_features"] == 19
+    assert metadata["training"]["hyper_parameters"]["seg_input"] == "xyz_hks"
+    assert metadata["metrics"]["numpy_parity"]["max_abs_logit_difference"] < 1e-4
+    assert SegNet.from_checkpoint(work / "seg").seg_input == "xyz_hks"
