@@ -337,13 +337,18 @@ class CAGENET_OT_skin(EngineOperator, bpy.types.Operator):
 
 
 class CAGENET_OT_segment(EngineOperator, bpy.types.Operator):
-    """Segment: a body-part label on every face."""
+    """Segment: a body-part label on every face.
+
+    The meshes are read in world space (their object transforms, and an armature's, applied; posed
+    armatures in their rest pose), and a network with positions among its inputs takes world +Z as up.
+    """
 
     bl_idname = "object.cagenet_segment"
     bl_label = "Segment"
     bl_description = (
         "Label every face of the selected meshes with a body part: a coloured material per part and a "
-        "'cagenet_segment' face attribute (Esc cancels)"
+        "'cagenet_segment' face attribute (Esc cancels). Up is world +Z, object transforms applied: "
+        "the character should stand along it, as Blender's importers leave it"
     )
     bl_options = {"REGISTER", "UNDO"}
     title = "Segment"
