@@ -43,7 +43,7 @@ def test_unregister_removes_everything_and_register_restores_it():
 def test_every_setting_and_operator_has_a_tooltip():
     settings = properties.CAGENET_PG_settings.bl_rna.properties
     names = [p.identifier for p in settings if p.identifier not in ("rna_type", "name")]
-    assert len(names) == 8
+    assert len(names) == 9
     for name in names:
         assert len(settings[name].description) > 20, name
     for cls in (*operators.CLASSES, preview.CAGENET_OT_preview):

@@ -424,3 +424,22 @@ def test_a_part_rigged_to_its_own_armature_with_a_shared_bone_name_follows_the_s
     # an armature with none of the skinned bones' names cannot read the new groups: left as it was
     assert [m.object for m in other.modifiers if m.type == "ARMATURE"] == [armature, prop_rig]
     assert f"'{other.name}' was also deformed" not in output
+
+
+def test_rigid_parts_by_default_give_each_eye_one_bone_and_the_option_turns_it_off(checkpoints):
+    # The eyes are two small separate spheres: rigid whatever the (untrained) network says about them.
+    armature, meshes = rigs.make_character()
+    eyes = next(o for o in meshes if o.name == "Eyes")
+    rigs.select([*meshes, armature], armature)
+    assert bpy.context.scene.cagenet_skin.rigid_parts is True
+    assert bpy.ops.object.cagenet_skin() == {"FINISHED"}
+    weights, counts = bone_weights(eyes)
+    assert (counts == 1).all()
+    half = len(eyes.data.vertices) // 2  # the left eye's vertices, then the right eye's
+    for eye in (weights[:half], weights[half:]):
+        assert (eye == eye[0]).all() and eye[0].max() == 1.0
+
+    bpy.context.scene.cagenet_skin.rigid_parts = False
+    assert bpy.ops.object.cagenet_skin() == {"FINISHED"}
+    _, counts = bone_weights(eyes)
+    assert counts.max() > 1

@@ -95,6 +95,11 @@ def build_parser():
     parser.add_argument(
         "--prune-threshold", type=float, default=defaults.prune_threshold, help="drop weights below this"
     )
+    parser.add_argument(
+        "--no-rigid-parts",
+        action="store_true",
+        help="keep smooth weights on small or single-bone pieces too (default: they follow one bone)",
+    )
     parser.add_argument("--all-bones", action="store_true", help="skin non-deform bones too")
     parser.add_argument(
         "--skin-checkpoint",
@@ -238,6 +243,7 @@ def main(argv=None):
         eps=args.eps,
         max_influences=args.max_influences,
         prune_threshold=args.prune_threshold,
+        rigid_parts=not args.no_rigid_parts,
         deform_only=not args.all_bones,
         skin_checkpoint=args.skin_checkpoint or environment_checkpoint(SKIN_CHECKPOINT_ENV),
     )

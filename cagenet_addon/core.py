@@ -454,6 +454,7 @@ class SkinRun:
                 eps=settings.eps,
                 max_influences=settings.max_influences or None,
                 prune_threshold=settings.prune_threshold,
+                rigid_parts=settings.rigid_parts,
                 progress=self.clock,
                 checkpoint=settings.skin_checkpoint,
             )

@@ -34,6 +34,7 @@ class CAGENET_PT_cage_skin(bpy.types.Panel):
         settings = layout.column(heading="Weights")
         settings.prop(props, "max_influences")
         settings.prop(props, "prune_threshold")
+        settings.prop(props, "rigid_parts")
         settings.prop(props, "normalise")
         settings.prop(props, "deform_only")
         settings.prop(props, "keep_locked")

@@ -39,6 +39,9 @@ class SkinSettings:
         Most bones per vertex; 0 keeps every bone.
     prune_threshold : float
         Weights below this are dropped (rows renormalised by the engine).
+    rigid_parts : bool
+        Separate pieces that are small or mostly on one bone follow that bone alone (engine
+        `rigid_part_weights`).
     normalise : bool
         Rows sum to 1 over the bone groups, locked groups included.
     deform_only : bool
@@ -57,6 +60,7 @@ class SkinSettings:
     # imports the whole engine at registration; blender_tests/test_registration.py checks they agree.
     max_influences: int = 4
     prune_threshold: float = 0.01
+    rigid_parts: bool = True
     normalise: bool = True
     deform_only: bool = True
     keep_locked: bool = True
@@ -101,6 +105,14 @@ class CAGENET_PG_settings(bpy.types.PropertyGroup):
         min=0.0,
         max=0.5,
         precision=4,
+    )
+    rigid_parts: BoolProperty(
+        name="Rigid Parts",
+        description="Every separate piece that is small (a helmet, a buckle, an eye) or already mostly on "
+        "one bone (a sword, a robot's plate) follows that bone alone, as an artist would weight it. "
+        "Clothes, long hair and bodies span joints and stay smooth. Pieces are found after merging "
+        "vertices that share a position",
+        default=SkinSettings.rigid_parts,
     )
     normalise: BoolProperty(
         name="Normalise",
@@ -180,6 +192,7 @@ def settings_from_context(context):
         eps=props.eps,
         max_influences=props.max_influences,
         prune_threshold=props.prune_threshold,
+        rigid_parts=props.rigid_parts,
         normalise=props.normalise,
         deform_only=props.deform_only,
         keep_locked=props.keep_locked,
