@@ -6,16 +6,21 @@ components after welding vertices that share a position, so a triangle soup or s
 pieces a modeller made), judges a piece rigid when its predicted weight mass is concentrated on one
 bone, and gives every vertex of a rigid piece that bone alone.
 
-How a piece is judged (`dominant_share`): the area-weighted mean, over the piece's vertices, of the
-weight of the bone that carries most of the piece's weight. A body, a shirt, a skirt or long hair spans
-joints and shares its weight between bones; a prop held in a hand or a helmet on a head is mostly on
-one bone already. Two guards: pieces of fewer than RIGID_MIN_FACES faces are left as they are (a
-jittered soup's triangles do not weld, and none of them is a part a modeller made), and so is a piece
-covering more than RIGID_MAX_AREA of the surface (a body, even one that is mostly on its root bone).
-The thresholds were chosen on the validation characters with `scripts/rigid_parts_sweep.py`
-(docs/RESULTS.md, "Rigid parts"): among the 325 pieces of 8 or more faces of the 34 validation
-characters, the artists weighted 244 to one bone (95% or more of their weight); a predicted share of at
-least 0.5 finds them with precision 0.90 and recall 0.78.
+How a piece is judged: it is rigid when it is small (its bounding box's longest side at most
+RIGID_EXTENT of the mesh's: a helmet, a buckle, an eye, a short haircut, too small to bend) or when the
+bone that carries most of its predicted weight carries at least RIGID_SHARE of it (`dominant_share`,
+area-weighted: a robot's forearm plate, a sheath, a spear). A body, a shirt, trousers or long hair are
+large and share their weight between the bones of the joints they span. Two guards: pieces of fewer than
+RIGID_MIN_FACES faces are left as they are (a jittered soup's triangles do not weld, and none of them is a
+part a modeller made), and so is a piece covering more than RIGID_MAX_AREA of the surface (a body, even
+one mostly on its root bone).
+
+The rule and its thresholds come from the pieces of 8 or more faces of two sets no network was trained
+on (`scripts/rigid_parts_sweep.py`, docs/RESULTS.md "Rigid parts"): the 34 validation characters (0 A.D.
+units with shields, helmets and spears, Quaternius' robot and skeleton, SuperTuxKart) and 12 generated
+anny humans dressed in MakeHuman clothes, shoes and hair. A share threshold of 0.5 alone helped the
+first set and stiffened the second (shoes and a ponytail spread over two bones); size or share >= 0.7
+helped both.
 """
 
 from __future__ import annotations
@@ -27,7 +32,10 @@ from scipy.sparse.csgraph import connected_components
 from .mesh import validate_mesh
 
 # A piece whose dominant bone carries at least this share of its (area-weighted) weight is rigid.
-RIGID_SHARE = 0.5
+RIGID_SHARE = 0.7
+# A piece whose bounding box's longest side is at most this share of the mesh's is small (a helmet, a
+# buckle, an eye, a short haircut) and rigid whatever its share: it is too small to bend.
+RIGID_EXTENT = 0.15
 # Pieces with fewer faces are never made rigid (unwelded soup triangles, stray fragments).
 RIGID_MIN_FACES = 8
 # A piece covering more than this share of the mesh's surface is a body, never a rigid part.
@@ -83,6 +91,16 @@ def _vertex_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     return np.bincount(F.reshape(-1), np.repeat(areas / 3.0, 3), minlength=len(V))
 
 
+def _piece_extents(V: np.ndarray, pieces: np.ndarray, n_pieces: int) -> np.ndarray:
+    """(p,) float64: each piece's longest bounding-box side over the whole mesh's."""
+    low = np.full((n_pieces, 3), np.inf)
+    high = np.full((n_pieces, 3), -np.inf)
+    np.minimum.at(low, pieces, V)
+    np.maximum.at(high, pieces, V)
+    whole = float(np.ptp(V, axis=0).max()) if len(V) else 0.0
+    return (high - low).max(axis=1) / whole if whole > 0 else np.zeros(n_pieces)
+
+
 def dominant_share(weights, vertex_areas, pieces) -> tuple[np.ndarray, np.ndarray]:
     """Per piece: its dominant bone and the share of its weight that bone carries.
 
@@ -120,6 +138,7 @@ def rigid_part_weights(
     share: float = RIGID_SHARE,
     min_faces: int = RIGID_MIN_FACES,
     max_area: float = RIGID_MAX_AREA,
+    extent: float = RIGID_EXTENT,
     return_pieces: bool = False,
 ):
     """(n,B) weights where every rigid piece follows its dominant bone alone.
@@ -135,9 +154,12 @@ def rigid_part_weights(
         Pieces with fewer faces are left as they are.
     max_area : float in (0, 1]
         Pieces covering more than this share of the mesh's surface area are left as they are.
+    extent : float in [0, 1]
+        Pieces whose bounding box's longest side is at most this share of the mesh's are rigid whatever
+        their dominant share (0: only the share decides).
     return_pieces : bool
         Also return a dict: "pieces" (n,) piece of every vertex, "rigid" (p,) bool, "bone" (p,) int,
-        "share" (p,) float.
+        "share" (p,) float, "extent" (p,) float.
 
     Returns
     -------
@@ -149,6 +171,8 @@ def rigid_part_weights(
         raise ValueError(f"min_faces must be an int >= 1, got {min_faces!r}")
     if isinstance(max_area, bool) or not isinstance(max_area, (int, float)) or not 0.0 < max_area <= 1.0:
         raise ValueError(f"max_area must be a number in (0, 1], got {max_area!r}")
+    if isinstance(extent, bool) or not isinstance(extent, (int, float)) or not 0.0 <= extent <= 1.0:
+        raise ValueError(f"extent must be a number in [0, 1], got {extent!r}")
     V, F = validate_mesh(vertices, faces, name="mesh")
     W = np.asarray(weights, dtype=np.float64)
     if W.ndim != 2 or W.shape[0] != len(V) or W.shape[1] == 0:
@@ -162,11 +186,13 @@ def rigid_part_weights(
     piece_area = np.bincount(pieces, areas, minlength=n_pieces)
     area_share = piece_area / piece_area.sum() if piece_area.sum() > 0 else np.ones(n_pieces)
     face_count = np.bincount(pieces[F[:, 0]], minlength=n_pieces) if len(F) else np.zeros(n_pieces, int)
-    rigid = (piece_share >= share) & (face_count >= min_faces) & (area_share <= max_area)
+    extents = _piece_extents(V, pieces, n_pieces)
+    eligible = (face_count >= min_faces) & (area_share <= max_area)
+    rigid = eligible & ((piece_share >= share) | (extents <= extent))
     out = W.astype(np.float32)
     on_rigid = rigid[pieces]
     out[on_rigid] = 0.0
     out[np.flatnonzero(on_rigid), bone[pieces[on_rigid]]] = 1.0
     if not return_pieces:
         return out
-    return out, {"pieces": pieces, "rigid": rigid, "bone": bone, "share": piece_share}
+    return out, {"pieces": pieces, "rigid": rigid, "bone": bone, "share": piece_share, "extent": extents}

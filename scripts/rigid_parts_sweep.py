@@ -16,9 +16,10 @@ from pathlib import Path
 import numpy as np
 
 from cagenet_engine import metrics
-from cagenet_engine.rigid import rigid_part_weights
+from cagenet_engine.rigid import RIGID_EXTENT, RIGID_MAX_AREA, rigid_part_weights
 from training.data.character import load_character
 from training.evaluation.measure import split_characters
+from training.evaluation.store import weights_stem
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -32,20 +33,23 @@ def main(argv=None):
     parser.add_argument("--cache", type=Path, default=ROOT / "out" / "characters")
     parser.add_argument("--split", type=Path, default=ROOT / "training" / "split.json")
     parser.add_argument("--method", default="ours")
-    parser.add_argument("--shares", default="0.5,0.6,0.7,0.8,0.9,0.95")
-    parser.add_argument("--max-area", type=float, default=0.3, help="largest piece area share made rigid")
+    parser.add_argument("--shares", default="0.5,0.6,0.7,0.8,0.9")
+    parser.add_argument(
+        "--max-area", type=float, default=RIGID_MAX_AREA, help="largest area share made rigid"
+    )
+    parser.add_argument("--extent", type=float, default=RIGID_EXTENT, help="pieces this small are rigid")
     args = parser.parse_args(argv)
     shares = [float(s) for s in args.shares.split(",")]
     characters, split = split_characters(args.cache, args.split, args.subset)
     hard = set(split.get("hard_surface", []))
     rows = []
     for relative_path, cache_file in characters:
-        path = args.eval / "weights" / f"{Path(relative_path).stem}-clean-{args.method}.npz"
+        path = args.eval / "weights" / f"{weights_stem(relative_path)}-clean-{args.method}.npz"
         if not path.is_file():
             continue
         character = load_character(cache_file)
         _, deform = character.skeleton(deform_only=True)
-        target = character.weights[:, deform].astype(np.float64)
+        target = np.clip(character.weights[:, deform].astype(np.float64), 0.0, None)
         with np.load(path) as stored:
             predicted = stored["weights"].astype(np.float64)
         base = metrics.skinning_metrics(predicted, target)
@@ -68,6 +72,7 @@ def main(argv=None):
                 part_ids=character.part_ids,
                 share=share,
                 max_area=args.max_area,
+                extent=args.extent,
                 return_pieces=True,
             )
             m = metrics.skinning_metrics(rigid, target)

@@ -247,9 +247,9 @@ def test_the_command_line_measures_every_variant_and_writes_the_tables(tmp_path)
     assert all(r["method"] == "nearest_bone" and not r["failed"] for r in rows)
     tables = (out / "tables.md").read_text()
     assert "| Nearest bone | soup_jitter | 1 | 0 | 0 |" in tables
-    stored = store.stored_weights(out, "tube", "soup", ["nearest_bone", "bbw"])  # bbw was not run
+    stored = store.stored_weights(out, "toys__tube", "soup", ["nearest_bone", "bbw"])  # bbw was not run
     assert list(stored) == ["nearest_bone"] and stored["nearest_bone"].shape == (3 * 176, 2)
-    assert store.stored_face_labels(out, "tube") is None  # --no-seg
+    assert store.stored_face_labels(out, "toys__tube") is None  # --no-seg
     evaluate.main(arguments)  # a rerun measures nothing again
     assert len((out / "skinning.jsonl").read_text().splitlines()) == len(measure.VARIANTS)
 
@@ -307,8 +307,9 @@ def test_ours_runs_through_the_public_api_and_is_skipped_without_a_checkpoint(tm
     np.testing.assert_allclose(result.weights.sum(axis=1), 1.0, atol=1e-5)
 
 
-def test_add_on_clean_up_and_the_no_cage_baseline_run_as_methods(tmp_path):
+def test_add_on_clean_up_and_the_no_cage_baseline_run_as_methods(tmp_path, monkeypatch):
     pytest.importorskip("torch")
+    import cagenet_engine
     from cagenet_engine.pipeline import RIGGING_MAX_INFLUENCES, RIGGING_PRUNE_THRESHOLD
     from training import model
 
@@ -330,6 +331,22 @@ def test_add_on_clean_up_and_the_no_cage_baseline_run_as_methods(tmp_path):
     assert cleaned[cleaned > 0].min() >= RIGGING_PRUNE_THRESHOLD
     np.testing.assert_allclose(cleaned.sum(axis=1), 1.0, atol=1e-5)
     assert np.abs(cleaned - raw).max() > 0 or raw[raw > 0].min() >= RIGGING_PRUNE_THRESHOLD
+    # The rigid methods post-process the same network run (kept for the mesh) instead of rerunning it.
+    from cagenet_engine import rigid_part_weights
+
+    calls = []
+    real = cagenet_engine.skin_weights
+    monkeypatch.setattr(cagenet_engine, "skin_weights", lambda *a, **k: calls.append(1) or real(*a, **k))
+    rigid = measure.run_skin_method("ours_rigid", mesh, bones, options).weights
+    both = measure.run_skin_method("ours_addon_rigid", mesh, bones, options).weights
+    assert calls == []
+    np.testing.assert_allclose(rigid, rigid_part_weights(V, F, raw, part_ids=mesh.part_ids), atol=1e-6)
+    assert ((both > 0).sum(axis=1) <= RIGGING_MAX_INFLUENCES).all()
+    np.testing.assert_allclose(both.sum(axis=1), 1.0, atol=1e-5)
+    other = augment.WildMesh.from_arrays(V + 0.01, F)
+    with pytest.warns(UserWarning):
+        measure.run_skin_method("ours_rigid", other, bones, options)
+    assert calls == [1]  # a new mesh runs the network again
 
     with pytest.raises(measure.MethodUnavailable, match="--no-cage"):
         measure.run_skin_method("nocage", mesh, bones, options)

@@ -69,11 +69,15 @@ def test_a_prop_mostly_on_one_bone_follows_it_alone_and_the_body_keeps_its_weigh
     assert (out[on_prop] == [0.0, 1.0, 0.0]).all()
     np.testing.assert_allclose(out[~on_prop], W[~on_prop], rtol=1e-6)
     assert info["rigid"].tolist() == [False, True]
-    # A prop spread over its bones stays smooth; a high share threshold leaves the 70% prop alone too.
+    # Judged by share alone (extent 0), a prop spread over its bones stays smooth, and a share threshold
+    # above 0.7 leaves the 70% prop alone too; judged by size, the small prop is rigid whatever its share.
     spread = W.copy()
     spread[on_prop] = [0.4, 0.35, 0.25]
-    np.testing.assert_allclose(rigid_part_weights(V, F, spread), spread, rtol=1e-6)
-    np.testing.assert_allclose(rigid_part_weights(V, F, W, share=0.8), W, rtol=1e-6)
+    np.testing.assert_allclose(rigid_part_weights(V, F, spread, extent=0.0), spread, rtol=1e-6)
+    np.testing.assert_allclose(rigid_part_weights(V, F, W, share=0.8, extent=0.0), W, rtol=1e-6)
+    _, info = rigid_part_weights(V, F, spread, return_pieces=True)
+    assert info["extent"][1] == pytest.approx(0.3 / np.ptp(V, axis=0).max())
+    assert info["rigid"].tolist() == [False, True] and info["bone"][1] == 0
     # Allowing pieces of any size makes the concentrated body rigid as well.
     assert rigid_part_weights(V, F, W, max_area=1.0, return_pieces=True)[1]["rigid"].all()
 
@@ -99,6 +103,7 @@ def test_pieces_with_few_faces_are_left_alone():
         ("min_faces", 0),
         ("min_faces", 2.5),
         ("max_area", 0.0),
+        ("extent", -0.1),
     ],
 )
 def test_bad_options_are_refused(option, value):

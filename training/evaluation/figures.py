@@ -97,13 +97,15 @@ def draw_figures(characters, out, results_dir, names, seed=0):
         character = load_character(cache_file)
         _, deform = character.skeleton(deform_only=True)
         target = character.weights[:, deform].astype(np.float64)
-        predicted = store.stored_weights(out, stem, "clean", FIGURE_METHODS)
+        predicted = store.stored_weights(out, store.weights_stem(relative_path), "clean", FIGURE_METHODS)
         title = f"{stem}: skin weights as colours (one colour per bone; black = unweighted)"
         path = results_dir / f"weights_{stem}.png"
         drawn.append(
             _weights_figure(plt, character.vertices, character.faces, target, predicted, title, path)
         )
-        wild = store.stored_weights(out, stem, WILD_FIGURE_VARIANT, WILD_FIGURE_METHODS)
+        wild = store.stored_weights(
+            out, store.weights_stem(relative_path), WILD_FIGURE_VARIANT, WILD_FIGURE_METHODS
+        )
         if wild:
             mesh = make_variant(
                 character, WILD_FIGURE_VARIANT, variant_rng(relative_path, WILD_FIGURE_VARIANT, seed)
@@ -114,7 +116,7 @@ def draw_figures(characters, out, results_dir, names, seed=0):
                 _weights_figure(plt, mesh.vertices, mesh.faces, target[mesh.source_vertex], wild, title, path)
             )
 
-        stored_labels = store.stored_face_labels(out, stem)
+        stored_labels = store.stored_face_labels(out, store.weights_stem(relative_path))
         if stored_labels is not None:
             face_labels = {"ground truth": stored_labels[1], "Cage Skin (ours)": stored_labels[0]}
             accuracy = metrics.segmentation_accuracy(

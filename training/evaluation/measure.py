@@ -27,13 +27,25 @@ from training.data.split import load_split
 from training.evaluation import HAVE_BPY, store
 
 VARIANTS = ("clean", "soup", "soup_flipped", "soup_jitter")
-SKIN_METHODS = ("ours", "ours_addon", "bone_heat", "bone_heat_merged", "nearest_bone", "nocage", "bbw")
+SKIN_METHODS = (
+    "ours",
+    "ours_addon",
+    "ours_rigid",
+    "ours_addon_rigid",
+    "bone_heat",
+    "bone_heat_merged",
+    "nearest_bone",
+    "nocage",
+    "bbw",
+)
 SEG_METHODS = ("ours", "nocage")
 SEG_VARIANTS = ("clean", "soup", "soup_flipped")  # the paper's souped test set flips half the faces
 JITTER_SIGMA = 0.002  # unit-box units
 METHOD_LABELS = {
     "ours": "Cage Skin (ours)",
     "ours_addon": "Cage Skin, add-on clean-up (4 bones, < 0.01 dropped)",
+    "ours_rigid": "Cage Skin, rigid parts",
+    "ours_addon_rigid": "Cage Skin, rigid parts and add-on clean-up",
     "bone_heat": "Automatic Weights, as given",
     "bone_heat_merged": "Automatic Weights after Merge by Distance",
     "nearest_bone": "Nearest bone",
@@ -119,27 +131,59 @@ def run_skin_method(method, mesh, skeleton, options):
                 f"no no-cage checkpoint at {checkpoint}.npz (python -m training.train skin --no-cage)"
             )
         return baselines.diffusionnet_nocage_weights(mesh.vertices, mesh.faces, skeleton, checkpoint)
-    if method in ("ours", "ours_addon"):
-        from cagenet_engine import CheckpointError, skin_weights
-        from cagenet_engine.pipeline import RIGGING_MAX_INFLUENCES, RIGGING_PRUNE_THRESHOLD
+    if method in OURS_METHODS:
+        return _ours(method, mesh, skeleton, options)
+    raise ValueError(f"method must be one of {SKIN_METHODS}, got {method!r}")
 
+
+# Our methods are one network run and four post-processings: ours (raw softmax), ours_addon (the
+# add-on's cap and pruning), ours_rigid (`rigid_part_weights`), ours_addon_rigid (rigid, then cap and
+# pruning, the order of skin_weights(rigid_parts=True, max_influences=..., prune_threshold=...)).
+OURS_METHODS = ("ours", "ours_addon", "ours_rigid", "ours_addon_rigid")
+
+
+def _ours(method, mesh, skeleton, options):
+    """One of OURS_METHODS on one mesh; the raw network weights are computed once per mesh (kept in
+    options["ours_raw"] for the next method on the same mesh object)."""
+    from cagenet_engine import (
+        RIGGING_MAX_INFLUENCES,
+        RIGGING_PRUNE_THRESHOLD,
+        CheckpointError,
+        limit_influences,
+        rigid_part_weights,
+        skin_weights,
+    )
+
+    memo = options.setdefault("ours_raw", {})
+    if memo.get("mesh") is not mesh:
+        memo.clear()
         kwargs = {
             "part_ids": mesh.part_ids,
             "checkpoint": options["skin_checkpoint"],
             **options["skin_options"],
         }
-        if method == "ours_addon":
-            kwargs.update(max_influences=RIGGING_MAX_INFLUENCES, prune_threshold=RIGGING_PRUNE_THRESHOLD)
         start = time.perf_counter()
         try:
-            weights = skin_weights(mesh.vertices, mesh.faces, skeleton, **kwargs)
+            memo["weights"] = skin_weights(mesh.vertices, mesh.faces, skeleton, **kwargs).astype(np.float64)
+            memo["error"] = None
         except CheckpointError as error:
             raise MethodUnavailable(str(error)) from error
         except (ValueError, RuntimeError, MemoryError) as error:
-            empty = np.zeros((len(mesh.vertices), skeleton.n_bones))
-            return baselines.BaselineResult(empty, time.perf_counter() - start, True, [repr(error)])
-        return baselines.BaselineResult(weights.astype(np.float64), time.perf_counter() - start, False)
-    raise ValueError(f"method must be one of {SKIN_METHODS}, got {method!r}")
+            memo["weights"], memo["error"] = None, error
+        memo["mesh"], memo["seconds"] = mesh, time.perf_counter() - start
+    if memo["error"] is not None:
+        empty = np.zeros((len(mesh.vertices), skeleton.n_bones))
+        return baselines.BaselineResult(empty, memo["seconds"], True, [repr(memo["error"])])
+    start = time.perf_counter()
+    weights = memo["weights"]
+    if method in ("ours_rigid", "ours_addon_rigid"):
+        weights = rigid_part_weights(mesh.vertices, mesh.faces, weights, part_ids=mesh.part_ids)
+    if method in ("ours_addon", "ours_addon_rigid"):
+        weights = limit_influences(
+            weights, max_influences=RIGGING_MAX_INFLUENCES, prune_threshold=RIGGING_PRUNE_THRESHOLD
+        )
+    seconds = memo["seconds"] + time.perf_counter() - start
+    return baselines.BaselineResult(np.asarray(weights, np.float64), seconds, False)
 
 
 def deformation_with_rest_for_unweighted(vertices, predicted, target, frames):

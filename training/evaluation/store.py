@@ -32,17 +32,26 @@ def append_row(path: Path, row: dict) -> None:
         handle.write(json.dumps(row, sort_keys=True, allow_nan=True) + "\n")
 
 
+def weights_stem(relative_path: str) -> str:
+    """The file-name stem of one character's stored weights: its whole path, folders joined by "__".
+
+    The file stem alone is not unique: every anny rig folder holds a 0000, 0001, ...
+    """
+    return "__".join(Path(relative_path).with_suffix("").parts)
+
+
 def save_weights(out: Path, relative_path: str, variant: str, method: str, weights: np.ndarray) -> None:
-    """Keep one method's (n,B) weights on one variant (float32) for the pictures."""
+    """Keep one method's (n,B) weights on one variant (float32) for the pictures and later sweeps."""
     (out / "weights").mkdir(exist_ok=True)
     np.savez_compressed(
-        out / "weights" / f"{Path(relative_path).stem}-{variant}-{method}.npz",
+        out / "weights" / f"{weights_stem(relative_path)}-{variant}-{method}.npz",
         weights=weights.astype(np.float32),
     )
 
 
 def stored_weights(out: Path, stem: str, variant: str, methods) -> dict[str, np.ndarray]:
-    """{method: (n,B) float64} of the weights `save_weights` kept for one character and variant."""
+    """{method: (n,B) float64} of the weights `save_weights` kept for one character (`weights_stem`) and
+    variant."""
     found = {}
     for method in methods:
         path = out / "weights" / f"{stem}-{variant}-{method}.npz"
@@ -56,7 +65,7 @@ def save_face_labels(out: Path, relative_path: str, predicted: np.ndarray, targe
     """Keep the clean variant's (m,) int64 predicted and ground-truth face labels for the pictures."""
     (out / "weights").mkdir(exist_ok=True)
     np.savez_compressed(
-        out / "weights" / f"{Path(relative_path).stem}-seg.npz", predicted=predicted, target=target
+        out / "weights" / f"{weights_stem(relative_path)}-seg.npz", predicted=predicted, target=target
     )
 
 
