@@ -242,10 +242,14 @@ def targets_section(skin_rows, seg_rows):
         f"| ours leaves no vertex unweighted | largest unweighted fraction over {len(ours)} rows: "
         f"{_fmt(worst, 4)} | {verdict(ok)} |"
     )
-    for method, what in (("ours", "raw weights"), ("ours_addon", "with the add-on's clean-up")):
+    for method, what in (
+        ("ours", "raw weights"),
+        ("ours_addon", "with the add-on's clean-up"),
+        ("ours_addon_rigid", "the add-on's defaults: rigid parts and clean-up"),
+    ):
         f1 = {v: summarise(skin_rows, method, v)["f1"] for v in VARIANTS}
         measured = {v: x for v, x in f1.items() if not math.isnan(x)}
-        if method == "ours_addon" and not measured:
+        if method != "ours" and not measured:
             continue
         ok = None if not measured else all(x >= 0.90 for x in measured.values())
         lines.append(
