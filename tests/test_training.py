@@ -286,6 +286,8 @@ def test_config_fills_presets_derived_paths_and_keeps_explicit_values(tmp_path):
         "label_smoothing",
         "width",
         "faces_per_step",
+        "seg_input",
+        "xyz_scale_jitter",
     }
     assert skin.weight_decay == 0.0 and "weight_decay" not in skin.as_dict()  # skinning: plain Adam
     with pytest.raises(ValueError, match="--ship with --no-cage"):

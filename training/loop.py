@@ -73,6 +73,8 @@ NEUTRAL_OPTION_VALUES = {
     "max_generated_share": None,
     "samples_per_epoch": 0,
     "limit_per_source": 0,
+    "seg_input": "hks",
+    "xyz_scale_jitter": 0.1,  # the default; it acts only with seg_input xyz_hks, which such states lack
 }
 
 
