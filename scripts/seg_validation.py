@@ -1,0 +1,89 @@
+"""Face accuracy of seg checkpoints on a split's validation humanoids, per character, source and style.
+
+    .venv/bin/python scripts/seg_validation.py cagenet_engine/checkpoints/seg out/training/seg_hks/seg \
+        out/training/seg_xyz/seg --split out/training/split_seg_humanoid.json --json out/seg_compare.json
+
+Every checkpoint runs on the same validation samples (the training runs' own: the rest pose at the
+validation offset, read from the preprocessing cache, built there if missing) through
+`training.tasks.seg.validation_metrics`, the measure the training runs select their best epoch by.
+Characters are grouped by source (split id prefix) and by style: "realistic" (0 A.D. units, CesiumMan,
+RiggedFigure, mannequiny: human proportions) or "stylised" (everything else: Quaternius' big-headed
+characters, robots, fruit).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+REALISTIC = ("0ad/", "khronos_gltf_samples/CesiumMan", "khronos_gltf_samples/RiggedFigure",
+             "godot_demo_projects/ragdoll_physics/mannequiny")
+
+
+def style(split_id: str) -> str:
+    """ "realistic" or "stylised" (module docstring)."""
+    return "realistic" if split_id.startswith(REALISTIC) else "stylised"
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("checkpoints", nargs="+", help="seg checkpoints, NAME of NAME.npz + NAME.json")
+    parser.add_argument("--split", default="training/split.json")
+    parser.add_argument("--json", type=Path, help="write the table's numbers here as well")
+    args, rest = parser.parse_known_args(argv)
+
+    import torch
+
+    from training import config as config_module
+    from training import dataset, preprocess
+    from training.device import setup_distributed
+    from training.model import load_model
+    from training.tasks import seg
+
+    torch.set_num_threads(1)
+    config = config_module.parse(["seg", "--split", args.split, "--threads", "1", "--workers", "1", *rest])
+    context = setup_distributed(config.device)
+    split = dataset.load_split(config)
+    _, validation_options = seg.preprocess_options(config)
+    records = preprocess.preprocess_all(split.validation, validation_options, config.cache_dir, workers=1)
+    records = [r for r in records if "error" not in r]
+    val_set = dataset.CageSampleDataset([[r] for r in records], **dataset.dataset_options(config, context))
+    ids = split.ids
+    results = {}
+    for path in args.checkpoints:
+        model, metadata = load_model(path, kind="seg")
+        metrics = seg.validation_metrics(model, val_set)
+        results[str(path)] = {"seg_input": model.seg_input, "per_character": metrics["per_character"]}
+    characters = sorted(next(iter(results.values()))["per_character"], key=lambda n: ids[n])
+    header = "| validation humanoid | source | style | " + " | ".join(args.checkpoints) + " |"
+    lines = [header, "|" + "---|" * (3 + len(args.checkpoints))]
+    for name in characters:
+        split_id = ids[name]
+        row = [results[p]["per_character"][name] for p in results]
+        lines.append(f"| {split_id} | {split_id.split('/')[0]} | {style(split_id)} | "
+                     + " | ".join(f"{a:.3f}" for a in row) + " |")
+    groups = {}
+    for name in characters:
+        split_id = ids[name]
+        for group in (f"source {split_id.split('/')[0]}", f"style {style(split_id)}", "all"):
+            groups.setdefault(group, []).append(name)
+    for group, names in sorted(groups.items()):
+        means = [np.mean([results[p]["per_character"][n] for n in names]) for p in results]
+        lines.append(f"| **mean, {group}** ({len(names)}) | | | "
+                     + " | ".join(f"**{m:.3f}**" for m in means) + " |")
+    print("\n".join(lines))
+    summary = {"checkpoints": results, "split_ids": {n: ids[n] for n in characters},
+               "groups": {g: names for g, names in groups.items()}}
+    if args.json:
+        args.json.write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+if __name__ == "__main__":
+    main()
