@@ -6,9 +6,9 @@
 Every checkpoint runs on the same validation samples (the training runs' own: the rest pose at the
 validation offset, read from the preprocessing cache, built there if missing) through
 `training.tasks.seg.validation_metrics`, the measure the training runs select their best epoch by.
-Characters are grouped by source (split id prefix) and by style: "realistic" (0 A.D. units, CesiumMan,
-RiggedFigure, mannequiny: human proportions) or "stylised" (everything else: Quaternius' big-headed
-characters, robots, fruit).
+Characters are grouped by source (`training.dataset.character_source`: 0ad, anny, stk, shared) and
+by style: "realistic" (0 A.D. units, CesiumMan, RiggedFigure, mannequiny: human proportions) or
+"stylised" (everything else: Quaternius' big-headed characters, robots, fruit).
 """
 
 from __future__ import annotations
@@ -61,17 +61,18 @@ def main(argv=None) -> dict:
         metrics = seg.validation_metrics(model, val_set)
         results[str(path)] = {"seg_input": model.seg_input, "per_character": metrics["per_character"]}
     characters = sorted(next(iter(results.values()))["per_character"], key=lambda n: ids[n])
+    sources = split.sources
     header = "| validation humanoid | source | style | " + " | ".join(args.checkpoints) + " |"
     lines = [header, "|" + "---|" * (3 + len(args.checkpoints))]
     for name in characters:
         split_id = ids[name]
         row = [results[p]["per_character"][name] for p in results]
-        lines.append(f"| {split_id} | {split_id.split('/')[0]} | {style(split_id)} | "
+        lines.append(f"| {split_id} | {sources[name]} | {style(split_id)} | "
                      + " | ".join(f"{a:.3f}" for a in row) + " |")
     groups = {}
     for name in characters:
         split_id = ids[name]
-        for group in (f"source {split_id.split('/')[0]}", f"style {style(split_id)}", "all"):
+        for group in (f"source {sources[name]}", f"style {style(split_id)}", "all"):
             groups.setdefault(group, []).append(name)
     for group, names in sorted(groups.items()):
         means = [np.mean([results[p]["per_character"][n] for n in names]) for p in results]
