@@ -36,6 +36,10 @@ def main(argv=None) -> dict:
     parser.add_argument("checkpoints", nargs="+", help="seg checkpoints, NAME of NAME.npz + NAME.json")
     parser.add_argument("--split", default="training/split.json")
     parser.add_argument("--json", type=Path, help="write the table's numbers here as well")
+    parser.add_argument(
+        "--rotations", default="0", help="degrees about +Z to turn every character by, comma-separated: "
+        "one column per checkpoint and angle (an HKS net's input does not change)"
+    )
     args, rest = parser.parse_known_args(argv)
 
     import torch
@@ -56,14 +60,17 @@ def main(argv=None) -> dict:
     val_set = dataset.CageSampleDataset([[r] for r in records], **dataset.dataset_options(config, context))
     ids = split.ids
     results = {}
+    angles = [float(a) for a in args.rotations.split(",")]
     for path in args.checkpoints:
-        model, metadata = load_model(path, kind="seg")
-        metrics = seg.validation_metrics(model, val_set)
-        results[str(path)] = {"seg_input": model.seg_input, "per_character": metrics["per_character"]}
+        model, _ = load_model(path, kind="seg")
+        for angle in angles:
+            metrics = seg.validation_metrics(model, val_set, rotation=np.radians(angle))
+            column = str(path) if angle == 0 else f"{path} @{angle:g}deg"
+            results[column] = {"seg_input": model.seg_input, "per_character": metrics["per_character"]}
     characters = sorted(next(iter(results.values()))["per_character"], key=lambda n: ids[n])
     sources = split.sources
-    header = "| validation humanoid | source | style | " + " | ".join(args.checkpoints) + " |"
-    lines = [header, "|" + "---|" * (3 + len(args.checkpoints))]
+    header = "| validation humanoid | source | style | " + " | ".join(results) + " |"
+    lines = [header, "|" + "---|" * (3 + len(results))]
     for name in characters:
         split_id = ids[name]
         row = [results[p]["per_character"][name] for p in results]

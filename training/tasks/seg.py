@@ -134,25 +134,30 @@ def step_loss_factory(config: SegConfig, device: torch.device):
 
 
 @torch.no_grad()
-def predict_faces(model, sample) -> np.ndarray:
-    """(m_s,) int64 predicted label of each stored face (eval mode)."""
+def predict_faces(model, sample, rotation: float = 0.0) -> np.ndarray:
+    """(m_s,) int64 predicted label of each stored face (eval mode), the character turned by `rotation`
+    radians about +Z first (which changes the input of an "xyz_hks" net only)."""
     model.eval()
-    logits = model(sample["operators"], sample_features(sample, model.seg_input))
+    features = sample_features(sample, model.seg_input)
+    if rotation and model.seg_input != "hks":
+        features = rotate_upright(features, rotation)
+    logits = model(sample["operators"], features)
     vertex_logits = mesh_logits(sample, np.arange(len(sample["arrays"]["rows"])), logits)
     faces = torch.as_tensor(sample["arrays"]["face_rows"], device=logits.device)
     return faces_from_vertex_logits(vertex_logits, faces).argmax(dim=1).cpu().numpy()
 
 
-def validation_metrics(model, val_set: CageSampleDataset) -> dict:
+def validation_metrics(model, val_set: CageSampleDataset, rotation: float = 0.0) -> dict:
     """Face accuracy per validation mesh (eps 0.005 cages), averaged over meshes; error = 1 - accuracy.
 
     ``per_character`` maps each validation mesh's character to its accuracy (kept in the checkpoint
-    metadata, not in log.csv).
+    metadata, not in log.csv). `rotation`: turn every character by this many radians about +Z first
+    (`predict_faces`).
     """
     per_character = {}
     for index in range(len(val_set)):
         sample = val_set[index]
-        predicted = predict_faces(model, sample)
+        predicted = predict_faces(model, sample, rotation)
         per_character[sample["record"]["character"]] = float(
             np.mean(predicted == sample["arrays"]["face_labels"])
         )
