@@ -5,7 +5,7 @@ import json
 import pytest
 
 from training.data.build_all import merge_entries
-from training.data.split import make_split, source_of, source_table
+from training.data.split import data_folder, make_split, source_table
 
 
 def _entry(family, *, humanoid=False, generated=False, licence="CC0-1.0", n_deform=20):
@@ -22,10 +22,10 @@ def cache(tmp_path):
         {"id": "pack/toy.glb", **_entry("pack:toy", n_deform=2)},
         {"id": "pack/broken.glb", "status": "failed", "reason": "no armature"},
     ]
-    entries += [{"id": f"anny/mixamo/{i:04d}", **_entry("anny/mixamo", humanoid=True, generated=True,
-                                                           licence="CC0-1.0")} for i in range(30)]
-    entries += [{"id": f"0ad/units/u{i}", **_entry(f"0ad/body{i // 2}", humanoid=i < 40,
-                                                   licence="CC-BY-SA-3.0")} for i in range(80)]
+    entries += [{"id": f"anny/mixamo/{i:04d}", "source": "anny",
+                 **_entry("anny/mixamo", humanoid=True, generated=True)} for i in range(30)]
+    entries += [{"id": f"0ad/units/u{i}", "source": "0ad",
+                 **_entry(f"0ad/body{i // 2}", humanoid=i < 40, licence="CC-BY-SA-3.0")} for i in range(80)]
     merge_entries(tmp_path, entries)
     return tmp_path
 
@@ -58,4 +58,16 @@ def test_source_table_counts_and_licences(cache):
     assert table["anny"] == {"licence": "CC0-1.0", "generated": True, "count": 30}
     assert table["0ad"] == {"licence": "CC-BY-SA-3.0", "generated": False, "count": 80}
     assert table["pack"]["count"] == 4  # the failed file is not counted
-    assert source_of("0ad/units/u1") == "0ad" and source_of("kaykit/x/Knight.glb") == "kaykit"
+    assert data_folder("0ad/units/u1") == "0ad" and data_folder("kaykit/x/Knight.glb") == "kaykit"
+
+
+def test_new_families_are_capped_per_training_source_not_per_folder(tmp_path):
+    from training.data.split import NEW_VALIDATION_CAP
+
+    # two new packs of the shared folder (no "source"): one training source, "shared", so the cap of
+    # new validation characters holds for both together (per folder each would take up to the cap)
+    entries = [{"id": f"pack{p}/c{i}.glb", **_entry(f"pack{p}:c{i}")} for p in "AB" for i in range(40)]
+    merge_entries(tmp_path, entries)
+    split = make_split(tmp_path, seed=1, previous={"train": [], "validation": [], "test": []})
+    assert 1 <= len(split["validation"]) <= NEW_VALIDATION_CAP + 1
+    assert not split["test"]

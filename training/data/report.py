@@ -17,7 +17,7 @@ from scipy.sparse.csgraph import connected_components
 from training.data.build import load_index
 from training.data.character import load_character
 from training.data.seglabels import SEGMENT_LABELS, character_labels, face_labels
-from training.data.split import load_split, source_of
+from training.data.split import data_folder, load_split
 
 # sources built by training.data.sources whose characters are summarised per source, not listed one by one
 # (their own pages under docs/dataset/ describe them); the shared folder's files (.b3d included) are listed.
@@ -87,14 +87,14 @@ def build_report(cache_dir, docs_dir, split_path):
     verified = json.loads(verify_path.read_text()) if verify_path.is_file() else {}
     split = load_split(split_path)
     subset_of = {path: name for name in ("train", "validation", "test") for path in split[name]}
-    hard_surface = {cid for cid in split.get("hard_surface", []) if source_of(cid) not in SOURCE_PAGES}
+    hard_surface = {cid for cid in split.get("hard_surface", []) if data_folder(cid) not in SOURCE_PAGES}
     pictures = docs_dir / "dataset"
     pictures.mkdir(parents=True, exist_ok=True)
     rows, failed, humanoids, notes, written = [], [], [], [], set()
     totals = {"vertices": 0, "welded": 0, "faces": 0, "frames": 0, "unweighted": 0, "bones": 0, "deform": 0,
               "multi_component": 0, "rigid_parts": 0, "animated": 0}
     world_sizes = []
-    shared = {cid: entry for cid, entry in index.items() if source_of(cid) not in SOURCE_PAGES}
+    shared = {cid: entry for cid, entry in index.items() if data_folder(cid) not in SOURCE_PAGES}
     for relative_path, entry in sorted(shared.items()):
         if entry["status"] != "ok":
             failed.append((relative_path, entry.get("reason", "")))
@@ -236,7 +236,7 @@ def source_rows(index, split):
     by_source = {}
     for cid, entry in sorted(index.items()):
         if entry["status"] == "ok":
-            by_source.setdefault(source_of(cid), []).append((cid, entry))
+            by_source.setdefault(data_folder(cid), []).append((cid, entry))
     rows = []
     for name, members in sorted(by_source.items(), key=lambda item: -len(item[1])):
         counts = [sum(subset_of.get(cid) == subset for cid, _ in members)

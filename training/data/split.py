@@ -21,7 +21,8 @@ one SuperTuxKart character. Once a split is committed it is frozen: its characte
 new characters of a known family join that family's subset, the test subset takes no new family (so
 published test results stay comparable across sessions), generated characters only train, and new
 families of artist-painted characters are drawn into validation by the rule above, source by source
-and at most 8 characters per source and stratum (so no new source dominates validation).
+(anny, 0ad, stk, minetest, the shared folder) and at most 8 characters per source and stratum (so no
+new source dominates validation).
 """
 
 import argparse
@@ -38,6 +39,7 @@ SPLIT_PATH = Path(__file__).resolve().parents[1] / "split.json"
 SUBSETS = ("train", "validation", "test")
 SEED = 4
 HELD_OUT_FRACTION = 0.15
+SHARED_SOURCE = "shared"  # the training source of the shared character folder's entries
 MIN_HELD_OUT_BONES = 5
 # characters of one new source drawn into validation, per stratum (humanoid or not), at most
 NEW_VALIDATION_CAP = 8
@@ -62,8 +64,22 @@ def family_of(relative_path, deform_bone_names):
     return folder + ":" + ",".join(sorted(deform_bone_names))
 
 
-def source_of(character_id):
-    """The source a split id belongs to: its first path component (`anny`, `0ad`, `kaykit`, ...)."""
+def character_source(entry):
+    """The training source of a character, from its character-cache index entry: the entry's "source"
+    (every builder of `training.data.sources` sets it: "anny", "0ad", "stk", "minetest"), else "shared"
+    (the shared character folder's entries carry none).
+
+    The one meaning of a character's source in training: the split draws new families into validation
+    source by source, an epoch's shares are per source (`training.dataset.stratum_shares`,
+    ``--source-weights``), and the checkpoint's ``training_sources`` counts characters per source.
+    """
+    return str(entry.get("source") or SHARED_SOURCE)
+
+
+def data_folder(character_id):
+    """The top folder of a split id (`anny`, `0ad`, `kaykit`, `quaternius_glb`, `minetest_mobs`, ...): where
+    the character's files come from, for the split's table of licences and the dataset report. A pack of the
+    shared folder is a folder of its own here; its training source is "shared" (`character_source`)."""
     return PurePosixPath(character_id).parts[0]
 
 
@@ -156,8 +172,9 @@ def make_split(cache_dir, seed=SEED, previous=None):
     if previous is None:
         assignment.update(_draw_held_out(open_families, humanoid_set, toys, rng, ("test", "validation")))
     else:  # per source, so one large new source does not make the validation set its own
-        for source in sorted({source_of(m[0]) for m in open_families.values()}):
-            mine = {f: m for f, m in open_families.items() if source_of(m[0]) == source}
+        source_of_family = {f: character_source(index[m[0]]) for f, m in open_families.items()}
+        for source in sorted(set(source_of_family.values())):
+            mine = {f: m for f, m in open_families.items() if source_of_family[f] == source}
             assignment.update(_draw_held_out(mine, humanoid_set, toys, rng, ("validation",),
                                              cap=NEW_VALIDATION_CAP))
     subsets = {name: [] for name in SUBSETS}
@@ -181,9 +198,9 @@ def make_split(cache_dir, seed=SEED, previous=None):
 
 
 def source_table(index):
-    """{source: {"licence", "generated", "count"}} over the ok entries of a cache index.
+    """{data folder (`data_folder`): {"licence", "generated", "count"}} over the ok entries of a cache index.
 
-    Licences come from the entries ("licence", several joined by ', ' when a source mixes them), or, for
+    Licences come from the entries ("licence", several joined by ', ' when a folder mixes them), or, for
     the shared folder's files, from its MANIFEST.md.
     """
     manifest = manifest_licences()
@@ -191,7 +208,7 @@ def source_table(index):
     for cid, entry in sorted(index.items()):
         if entry["status"] != "ok":
             continue
-        row = table.setdefault(source_of(cid), {"licences": set(), "generated": False, "count": 0})
+        row = table.setdefault(data_folder(cid), {"licences": set(), "generated": False, "count": 0})
         licence = entry.get("licence") or manifest.get(cid, "see MANIFEST.md")
         row["licences"].add(licence)
         row["generated"] = row["generated"] or bool(entry.get("generated"))
