@@ -98,8 +98,8 @@ def synthetic_character(seed: int) -> Character:
 def write_cache(folder, seeds=(0, 1, 2)):
     """A character cache (npz + index.json) and a split file: the last seed is the validation character.
 
-    The first character has the split id of a training source ("anny/..."), the others are paths of
-    the shared character folder.
+    The first character has the split id and the index "source" of a training source ("anny"), the
+    others are paths of the shared character folder (no "source").
     """
     folder.mkdir(parents=True, exist_ok=True)
     index = {}
@@ -108,6 +108,8 @@ def write_cache(folder, seeds=(0, 1, 2)):
         save_character(synthetic_character(seed), folder / name)
         split_id = f"anny/synthetic_{seed}" if seed == seeds[0] else f"synthetic/{seed}.glb"
         index[split_id] = {"status": "ok", "cache_file": name}
+        if seed == seeds[0]:
+            index[split_id]["source"] = "anny"
     (folder / "index.json").write_text(json.dumps(index))
     names = sorted(index)
     split = folder / "split.json"
@@ -315,18 +317,28 @@ def test_the_script_wrappers_run_the_shared_entry_point_and_report_bad_data_in_o
         assert run.returncode == 1 and run.stderr.strip().startswith("error: --data-dir"), run.stderr
 
 
-def test_training_sources_count_characters_by_split_id_prefix():
-    from training.export import source_name, training_sources
+def test_training_sources_count_characters_by_their_index_source():
+    from training.data.split import character_source, data_folder
+    from training.export import training_sources
 
-    assert [source_name(i) for i in ("anny/a", "0ad/b/c.dae", "stk/k", "kaykit/Knight.glb", "anny.glb")] == [
-        "anny",
-        "0ad",
-        "stk",
-        "shared",
-        "shared",
-    ]
-    ids = {"a": "anny/a", "b": "quaternius/b.glb", "c": "stk/c", "d": "anny/d"}
-    assert training_sources(["a", "b", "c", "d"], ids) == {"anny": 2, "shared": 1, "stk": 1}
+    entries = {  # a builder of training.data.sources sets "source"; the shared folder's entries have none
+        "anny/mixamo/0001": {"source": "anny"},
+        "0ad/units/b": {"source": "0ad"},
+        "stk/k": {"source": "stk"},
+        "minetest_mobs/mobs_animal/mobs_bee.b3d": {"source": "minetest"},
+        "kaykit/Knight.glb": {},
+        "anny.glb": {"source": None},
+    }
+    sources = {cid: character_source(entry) for cid, entry in entries.items()}
+    assert list(sources.values()) == ["anny", "0ad", "stk", "minetest", "shared", "shared"]
+    assert data_folder("minetest_mobs/mobs_animal/mobs_bee.b3d") == "minetest_mobs"  # not the source
+    assert training_sources(list(entries), sources) == {
+        "0ad": 1,
+        "anny": 1,
+        "minetest": 1,
+        "shared": 2,
+        "stk": 1,
+    }
 
 
 def test_step_rows_keep_mirror_partners_and_all_rows_when_few():
@@ -906,3 +918,186 @@ def test_a_weighted_run_preprocesses_only_the_characters_it_draws_and_the_tasks_
     assert epochs == resumed_epochs == 2
     for name, value in expected.items():
         assert torch.equal(value, got[name]), name
+
+
+# ---------------------------------------------------------------------------------------------------
+# lazy preprocessing: an epoch preprocesses the characters it draws first
+
+
+def _lazy_set(names, draws, calls, fail=()):
+    """A LazyCharacterDataset over fake characters `names` whose `preprocess` records what it is asked
+    for in `calls` and gives each character two mesh variants at two cage offsets (a character in
+    `fail` gives an error); groups as the segmentation task makes them."""
+    from training.tasks import seg
+
+    def preprocess(paths, collective):
+        calls.append(([Path(p).stem for p in paths], collective))
+        records, skipped = [], []
+        for path in paths:
+            name = Path(path).stem
+            if name in fail:
+                skipped.append({"character": name, "error": "ValueError: broken"})
+                continue
+            records += [
+                {"character": name, "variant": variant, "eps": eps, "path": f"{name}_{variant}_{eps}"}
+                for variant in ("rest", "pose1+wild0")
+                for eps in (0.01, 0.02)
+            ]
+        return records, skipped
+
+    return dataset.LazyCharacterDataset(
+        [Path(f"{name}.npz") for name in names],
+        draws,
+        preprocess,
+        seg.training_groups,
+        seed=3,
+        device=torch.device("cpu"),
+        operators_to_torch=None,
+        k=8,
+        cache_dir=Path("unused"),
+    )
+
+
+def _epoch_records(train_set, sampler, epoch):
+    """The records (paths: character, variant, drawn offset) one epoch steps through, in order."""
+    train_set.set_epoch(epoch)
+    sampler.set_epoch(epoch)
+    return [train_set.drawn_record(index)["path"] for index in sampler]
+
+
+def test_a_lazy_dataset_preprocesses_what_an_epoch_draws_first_and_a_resumed_one_steps_the_same():
+    names = [f"c{i}-{i:016x}-v1" for i in range(12)]
+    sources = ["anny"] * 6 + ["shared"] * 6
+
+    def draws(epoch):
+        return dataset.draw_epoch(sources, [False] * 12, 4, 2, epoch, {"anny": 0.5})
+
+    straight_calls = []
+    straight = _lazy_set(names, draws, straight_calls)
+    sampler = dataset.DrawnCharacterSampler(straight.group_characters, straight.names, draws, seed=3)
+    assert len(straight) == 0 and not straight_calls  # nothing before the first epoch
+    steps = {epoch: _epoch_records(straight, sampler, epoch) for epoch in (1, 2, 3)}
+    seen = set()
+    for epoch, (asked, collective) in zip((1, 2, 3), straight_calls, strict=True):
+        drawn = {names[i] for i in draws(epoch)}
+        assert set(asked) == drawn - seen and collective  # only the epoch's characters not added yet
+        seen |= drawn
+        assert len(steps[epoch]) == 2 * len(draws(epoch))  # every variant of every drawn character
+    assert len(straight) == 2 * len(seen)
+
+    # a run resumed after epoch 1: its first dataset call is epoch 2, the items are numbered otherwise,
+    # and yet it steps through the same samples at the same drawn cage offsets
+    resumed_calls = []
+    resumed = _lazy_set(names, draws, resumed_calls)
+    resumed_sampler = dataset.DrawnCharacterSampler(resumed.group_characters, resumed.names, draws, seed=3)
+    for epoch in (2, 3):
+        assert _epoch_records(resumed, resumed_sampler, epoch) == steps[epoch]
+    assert set(resumed_calls[0][0]) == {names[i] for i in draws(2)}
+    assert {path.rsplit("_", 1)[1] for path in steps[2] + steps[3]} == {"0.01", "0.02"}  # both offsets drawn
+    # the main rank's record at the end: the epochs the resumed process did not run, read alone
+    resumed.prepare(draws(1), collective=False)
+    assert resumed_calls[-1][1] is False
+    assert sorted(map(str, resumed.records)) == sorted(map(str, straight.records))
+
+    # DDP: every rank builds the same dataset and steps through its own share of the same epoch
+    shares = []
+    for rank in (0, 1):
+        ranked = _lazy_set(names, draws, [])
+        ranked_sampler = dataset.DrawnCharacterSampler(
+            ranked.group_characters, ranked.names, draws, seed=3, rank=rank, world_size=2
+        )
+        shares.append(_epoch_records(ranked, ranked_sampler, 2))
+    assert len(shares[0]) == len(shares[1]) and sorted(shares[0] + shares[1]) == sorted(steps[2])
+
+
+def test_a_lazy_epoch_whose_characters_all_fail_is_refused_and_failures_are_kept():
+    names = ["a-0000000000000000-v1", "b-0000000000000001-v1"]
+    train_set = _lazy_set(names, lambda epoch: np.array([epoch - 1]), [], fail={names[1]})
+    train_set.set_epoch(1)
+    assert train_set.skipped == [] and len(train_set) == 2
+    with pytest.raises(ValueError, match="epoch 2 drew 1 characters and none has a training sample"):
+        train_set.set_epoch(2)
+    assert train_set.skipped == [{"character": names[1], "error": "ValueError: broken"}]
+
+
+def test_loaded_samples_stay_within_the_memory_budget_and_read_back_the_same(cache):
+    from training.model import TorchOperators
+
+    path = sorted(cache["data"].glob("*.npz"))[0]
+    options = preprocess.PreprocessOptions(
+        task="skin",
+        eps_values=(0.02,),
+        cage_faces=300,
+        max_cage_faces=400,
+        k=24,
+        max_rows=600,
+        posed_variants=1,
+    )
+    records = preprocess.preprocess_character(path, options, cache["pre"])
+    kwargs = dict(
+        seed=0,
+        device=torch.device("cpu"),
+        k=24,
+        cache_dir=cache["pre"],
+        operators_to_torch=lambda ops, device: TorchOperators.from_numpy(ops, device=device),
+    )
+    roomy = dataset.CageSampleDataset([[r] for r in records], **kwargs)
+    first = roomy[0]
+    size = dataset.loaded_bytes({k: v for k, v in first.items() if k != "mvc"})
+    assert size > first["arrays"]["pair_features"].nbytes  # arrays, tensors and operators all counted
+    assert roomy[0]["tensors"] is first["tensors"]  # kept: not read again
+    tight = dataset.CageSampleDataset([[r] for r in records], **kwargs, memory_budget=size)
+    kept = tight[0]
+    tight[1]  # over the budget: the least recently used item goes, the last one stays
+    assert list(tight._loaded) == [records[1]["path"]]
+    again = tight[0]
+    assert again["tensors"] is not kept["tensors"]
+    for name, value in kept["tensors"].items():
+        assert torch.equal(value, again["tensors"][name]), name
+    assert torch.equal(kept["operators"].evecs, again["operators"].evecs)
+
+
+def test_a_lazy_run_preprocesses_each_epoch_s_new_characters_and_resumes_exactly(tmp_path):
+    import os
+
+    os.environ.setdefault("CAGENET_MVC_BACKEND", "numpy")
+    data_dir, split = write_cache(tmp_path / "characters", seeds=(0, 1, 2, 3, 4))
+    pre = tmp_path / "pre"
+    common = [
+        "--data-dir", str(data_dir), "--split", str(split), "--cache-dir", str(pre),
+        "--posed-variants", "0", "--samples-per-epoch", "2", "--train-seed", "2",
+        "--vertices-per-step", "128", *TINY,
+    ]  # fmt: skip
+    run = config.parse(["skin", *common, "--epochs", "2"])
+    loaded = dataset.load_split(run)
+    names = [preprocess.character_name(path) for path in loaded.train]
+    draws = {epoch: {names[i] for i in drawn} for epoch, drawn in dataset.run_draws(run, loaded).items()}
+    assert len(names) == 4 and draws[2] - draws[1] and names[0] in draws[1]  # epoch 2 draws a new one
+
+    def preprocessed():
+        """Characters with samples in the cache, without the validation character."""
+        stems = {p.name.split("_", 1)[1].rsplit("_", 1)[0] for p in (pre / "samples").glob("skin_*.npz")}
+        return stems - {"synthetic_4-0000000000000004-v1"}
+
+    resumed, straight = tmp_path / "resumed", tmp_path / "straight"
+    # a 2-epoch run stopped by its time budget after epoch 1 (as a session ends) ...
+    first = train.main(
+        ["skin", *common, "--epochs", "2", "--time-budget-min", "1e-6", "--work-dir", str(resumed)]
+    )
+    assert first["stopped_by_time"] and first["epochs_done"] == 1
+    assert preprocessed() == draws[1]  # ... preprocessed the first epoch's characters only
+    rows = loop.LossLog(resumed / "log.csv", resumed / "curves.png").rows()
+    assert rows[0]["preprocess_seconds"] > 0
+    train.main(["skin", *common, "--epochs", "2", "--work-dir", str(resumed), "--resume"])
+    assert preprocessed() == draws[1] | draws[2]  # epoch 2 added its new characters only
+    train.main(["skin", *common, "--epochs", "2", "--work-dir", str(straight)])
+    (expected, epochs), (got, resumed_epochs) = _final_parameters(straight), _final_parameters(resumed)
+    assert epochs == resumed_epochs == 2
+    for name, value in expected.items():
+        assert torch.equal(value, got[name]), name
+    records = [json.loads((work / "skin.json").read_text())["training"] for work in (resumed, straight)]
+    for record in records:  # the resumed run's record names the characters of both its sessions' epochs
+        assert record["data"]["train_characters"] == sorted(draws[1] | draws[2])
+        assert record["n_train_samples"] == len(draws[1] | draws[2])  # one rest-pose sample each
+        assert record["training_sources"] == {"anny": 1, "shared": len(draws[1] | draws[2]) - 1}
+    assert records[0]["data"] == records[1]["data"]

@@ -1,16 +1,19 @@
 """From the split file to what the loop iterates: the characters, their preprocessed samples, the dataset.
 
-`load_split` resolves the split's characters in the character cache, `preprocess_split` turns them into
-samples (`training.preprocess`, cached on disk), and `CageSampleDataset` serves the samples one mesh at
-a time (with the cage-offset draw per epoch). `mesh_logits` maps a network's outputs on the cage (or,
-without a cage, on the mesh itself) to the sample's stored mesh rows; `step_rows` draws the rows of one
-step.
+`load_split` resolves the split's characters in the character cache; `training_set` builds the training
+dataset: a `CageSampleDataset` of every training character, preprocessed before the first epoch, when
+each epoch is every mesh once, or, when the run draws its epochs by source (`run_draws`), a
+`LazyCharacterDataset` whose `set_epoch` preprocesses the characters an epoch draws first
+(`preprocess_characters`, `training.preprocess`, cached on disk). Both serve the samples one mesh at a
+time (with the cage-offset draw per epoch), read from the cache and kept in memory within a byte
+budget. `mesh_logits` maps a network's outputs on the cage (or, without a cage, on the mesh itself) to
+the sample's stored mesh rows; `step_rows` draws the rows of one step.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections import Counter
+from collections import Counter, OrderedDict
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +24,8 @@ from torch.utils.data import Dataset
 from training.config import TrainConfig
 from training.device import DistributedContext
 
+LOADED_BYTES_BUDGET = 3 * 2**30  # loaded samples a dataset keeps in memory, in bytes (the least recent go)
+
 
 class CageSampleDataset(Dataset):
     """Preprocessed samples (records of `training.preprocess`) as a map-style dataset, one item per mesh.
@@ -30,7 +35,7 @@ class CageSampleDataset(Dataset):
     groups : list of list of dict
         One group per mesh variant: its samples at each cage offset eps. Item i draws one member of group
         i per epoch (the cage-offset augmentation; a group of one is always that sample), seeded by
-        (seed, epoch, i) so every DDP rank and a resumed run draw the same.
+        (seed, epoch, keys[i]) so every DDP rank and a resumed run draw the same.
     seed : int
     device : torch.device
     operators_to_torch : callable
@@ -39,67 +44,219 @@ class CageSampleDataset(Dataset):
         Eigenpairs; the operators are re-read from the preprocessing cache (`cache_dir`/operators).
     cache_dir : Path
         The preprocessing cache root.
+    keys : list of tuple of int, optional
+        What seeds each group's draw besides (seed, epoch); default (i,) for group i.
+    memory_budget : int
+        Bytes of loaded items kept in memory (`LOADED_BYTES_BUDGET`): past it the least recently used
+        items are dropped (the last one loaded always stays) and read again from the cache, the same
+        bit for bit, when drawn again.
 
     Items are dicts: ``record`` (the preprocess record), ``arrays`` (the sample's numpy arrays, P rows
     excluded), ``tensors`` (float/int torch tensors of the arrays on `device`), ``operators`` and ``mvc``,
     a read-only memory map (r, c) float32 of P's rows, so a step reads only the rows it uses (None for a
-    no-cage sample; `mesh_logits` handles both). Everything but ``mvc`` is kept in memory after first use.
+    no-cage sample; `mesh_logits` handles both). ``skipped`` lists the characters whose preprocessing
+    failed ({"character", "error"}).
     """
 
-    def __init__(self, groups, *, seed, device, operators_to_torch, k, cache_dir):
-        if not groups or any(not group for group in groups):
-            raise ValueError("no training samples: every group needs at least one preprocessed sample")
+    def __init__(
+        self,
+        groups,
+        *,
+        seed,
+        device,
+        operators_to_torch,
+        k,
+        cache_dir,
+        keys=None,
+        memory_budget=LOADED_BYTES_BUDGET,
+    ):
+        if any(not group for group in groups):
+            raise ValueError("every group of samples needs at least one preprocessed sample")
         self.groups = [list(group) for group in groups]
+        self.keys = [(i,) for i in range(len(self.groups))] if keys is None else [tuple(k) for k in keys]
+        if len(self.keys) != len(self.groups):
+            raise ValueError(f"{len(self.keys)} keys for {len(self.groups)} groups of samples")
         self.seed = int(seed)
         self.device = device
         self.operators_to_torch = operators_to_torch
         self.k = int(k)
         self.cache_dir = Path(cache_dir)
+        self.memory_budget = int(memory_budget)
         self.epoch = 0
-        self._loaded: dict[str, dict] = {}
+        self.skipped: list[dict] = []
+        self._loaded: OrderedDict[str, tuple[dict, int]] = OrderedDict()
+        self._loaded_bytes = 0
 
     def __len__(self) -> int:
         return len(self.groups)
 
+    @property
+    def records(self) -> list[dict]:
+        """Every sample record of the dataset, group by group."""
+        return [record for group in self.groups for record in group]
+
+    def description(self) -> str:
+        """What the dataset holds, for the curves' title."""
+        return f"{len(self)} meshes"
+
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
 
-    def __getitem__(self, index: int) -> dict:
+    def drawn_record(self, index: int) -> dict:
+        """The record of group `index` that this epoch draws (its cage offset)."""
         group = self.groups[index]
-        choice = int(np.random.default_rng([self.seed, self.epoch, index]).integers(len(group)))
-        return self.load(group[choice])
+        choice = int(np.random.default_rng([self.seed, self.epoch, *self.keys[index]]).integers(len(group)))
+        return group[choice]
+
+    def __getitem__(self, index: int) -> dict:
+        return self.load(self.drawn_record(index))
 
     def load(self, record: dict) -> dict:
-        """The item of one record (cached in memory except the P rows)."""
-        from cagenet_engine import CageOperators
-
-        cached = self._loaded.get(record["path"])
-        if cached is None:
-            with np.load(record["path"], allow_pickle=False) as archive:
-                arrays = {name: archive[name] for name in archive.files if name != "record_json"}
-            operators = CageOperators.compute(
-                arrays["cage_vertices"],
-                arrays["cage_faces"],
-                k=self.k,
-                cache_dir=self.cache_dir / "operators",
-            )
-            tensors = {
-                name: torch.as_tensor(
-                    value, dtype=torch.float32 if value.dtype.kind == "f" else torch.int64
-                ).to(self.device)
-                for name, value in arrays.items()
-                if value.dtype.kind in "fiu"
-            }
-            cached = {
-                "record": record,
-                "arrays": arrays,
-                "tensors": tensors,
-                "cage_operators": operators,
-                "operators": self.operators_to_torch(operators, self.device),
-            }
-            self._loaded[record["path"]] = cached
+        """The item of one record (kept in memory, within `memory_budget`, except the P rows)."""
+        path = record["path"]
+        if path in self._loaded:
+            self._loaded.move_to_end(path)
+            cached = self._loaded[path][0]
+        else:
+            cached = self._read(record)
+            size = loaded_bytes(cached)
+            self._loaded[path] = (cached, size)
+            self._loaded_bytes += size
+            while self._loaded_bytes > self.memory_budget and len(self._loaded) > 1:
+                _, (_, dropped) = self._loaded.popitem(last=False)
+                self._loaded_bytes -= dropped
         mvc = np.load(record["mvc_path"], mmap_mode="r") if record.get("mvc_path") else None
         return dict(cached, mvc=mvc)
+
+    def _read(self, record: dict) -> dict:
+        from cagenet_engine import CageOperators
+
+        with np.load(record["path"], allow_pickle=False) as archive:
+            arrays = {name: archive[name] for name in archive.files if name != "record_json"}
+        operators = CageOperators.compute(
+            arrays["cage_vertices"],
+            arrays["cage_faces"],
+            k=self.k,
+            cache_dir=self.cache_dir / "operators",
+        )
+        tensors = {
+            name: torch.as_tensor(value, dtype=torch.float32 if value.dtype.kind == "f" else torch.int64).to(
+                self.device
+            )
+            for name, value in arrays.items()
+            if value.dtype.kind in "fiu"
+        }
+        return {
+            "record": record,
+            "arrays": arrays,
+            "tensors": tensors,
+            "cage_operators": operators,
+            "operators": self.operators_to_torch(operators, self.device),
+        }
+
+
+class LazyCharacterDataset(CageSampleDataset):
+    """The training samples of a run that draws its epochs: a dataset over characters whose samples are
+    preprocessed when an epoch first draws them.
+
+    Parameters
+    ----------
+    characters : list of Path
+        The training characters (n,) (``Split.train``) that `draws` index.
+    draws : callable
+        ``draws(epoch) -> (d,) int64`` indices into `characters` (`run_draws`).
+    preprocess : callable
+        ``preprocess(paths, collective) -> (records, skipped)`` (`preprocess_characters` with the run's
+        options); `collective` True on every DDP rank at once.
+    group_records : callable
+        ``group_records(records of one character) -> list of groups`` (the task's `training_groups`).
+    **options
+        The `CageSampleDataset` options (seed, device, operators_to_torch, k, cache_dir, memory_budget).
+
+    `set_epoch` preprocesses the drawn characters that this process has not added yet (`prepare`) and
+    adds their groups. Group j of character i is keyed (i, j), so its cage-offset draw does not depend on
+    the epoch a run started at: a resumed run draws what the uninterrupted one draws. Items are numbered
+    in the order they were added; `DrawnCharacterSampler` reaches them through ``group_characters``.
+    """
+
+    def __init__(self, characters, draws, preprocess, group_records, **options):
+        from training.preprocess import character_name
+
+        super().__init__([], **options)
+        self.characters = [Path(path) for path in characters]
+        self.names = [character_name(path) for path in self.characters]
+        self.draws = draws
+        self.preprocess = preprocess
+        self.group_records = group_records
+        self.group_characters: list[str] = []
+        self.added: set[int] = set()
+
+    def description(self) -> str:
+        return f"meshes of {len(self.characters)} characters drawn by epoch"
+
+    def set_epoch(self, epoch: int) -> None:
+        """Epoch `epoch`'s draw: preprocess its characters not added yet (collective), then its item draw.
+
+        Raises
+        ------
+        ValueError
+            If none of the epoch's drawn characters has a sample.
+        """
+        super().set_epoch(epoch)
+        drawn = self.draws(self.epoch)
+        self.prepare(drawn, collective=True)
+        names = {self.names[i] for i in drawn}
+        if not any(character in names for character in self.group_characters):
+            raise ValueError(
+                f"epoch {self.epoch} drew {len(names)} characters and none has a training sample; "
+                f"errors: {self.skipped[:3]}"
+            )
+
+    def prepare_epochs(self, epochs, collective: bool = True) -> None:
+        """`prepare` the characters that any of `epochs` draws (``--preprocess-only``; the record)."""
+        self.prepare([int(i) for epoch in epochs for i in self.draws(epoch)], collective)
+
+    def prepare(self, indices, collective: bool = True) -> None:
+        """Preprocess (or read from the cache) the characters `indices` (into `characters`) not added yet,
+        and add their groups. `collective`: every DDP rank calls it at once (the main rank preprocesses in
+        the pool, the others then read); False: this process alone (the main rank's record at the end)."""
+        new = [i for i in dict.fromkeys(int(i) for i in indices) if i not in self.added]
+        if not new:
+            return
+        records, skipped = self.preprocess([self.characters[i] for i in new], collective)
+        by_character: dict[str, list[dict]] = {}
+        for record in records:
+            by_character.setdefault(record["character"], []).append(record)
+        for i in new:
+            self.added.add(i)
+            for j, group in enumerate(self.group_records(by_character.get(self.names[i], []))):
+                self.groups.append(list(group))
+                self.keys.append((i, j))
+                self.group_characters.append(self.names[i])
+        self.skipped.extend(skipped)
+
+
+def loaded_bytes(value) -> int:
+    """Bytes of the numpy arrays, scipy sparse matrices and torch tensors in `value` (dicts, lists and
+    dataclasses searched; views counted as their own)."""
+    import scipy.sparse
+
+    if isinstance(value, np.ndarray):
+        return int(value.nbytes)
+    if isinstance(value, torch.Tensor):
+        if value.layout != torch.strided:
+            return loaded_bytes(value._values()) + loaded_bytes(value._indices())
+        return int(value.element_size() * value.nelement())
+    if scipy.sparse.issparse(value):
+        parts = ("data", "indices", "indptr", "row", "col")
+        return sum(int(getattr(value, name).nbytes) for name in parts if hasattr(value, name))
+    if isinstance(value, dict):
+        return sum(loaded_bytes(v) for v in value.values())
+    if isinstance(value, list | tuple):
+        return sum(loaded_bytes(v) for v in value)
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return sum(loaded_bytes(getattr(value, field.name)) for field in dataclasses.fields(value))
+    return 0
 
 
 def mesh_logits(sample: dict, take: np.ndarray, cage_logits: torch.Tensor) -> torch.Tensor:
@@ -171,8 +328,9 @@ class Split:
         id (the character's path relative to its source, e.g. "kaykit/Knight.glb" or "anny/...")}, for
         every file above.
     sources, generated : dict
-        {character name: its source (index entry "source"; "shared" for the shared folder's entries,
-        which carry none)} and {character name: whether it is generated (index "generated")}.
+        {character name: its training source (`training.data.split.character_source` of its index
+        entry: "anny", "0ad", "stk", "minetest", or "shared" for the shared folder)} and {character name:
+        whether it is generated (index "generated")}.
     humanoid : frozenset or None
         Names of the characters the split file lists as humanoid (its "humanoid" list), None when it has
         no such list: a segmentation run draws its epochs from these (the others give no sample).
@@ -204,7 +362,7 @@ def load_split(config: TrainConfig) -> Split:
     (`per_source_subset`).
     """
     from training.data.build import load_index
-    from training.data.split import cache_files
+    from training.data.split import cache_files, character_source
     from training.data.split import load_split as read_split_file
     from training.preprocess import character_name
 
@@ -261,12 +419,6 @@ def per_source_subset(sources: list[str], limit: int, seed: int) -> np.ndarray:
         ranks = np.random.default_rng([int(seed), *source.encode()]).permutation(len(members))
         keep[members[ranks < limit]] = True
     return keep
-
-
-def character_source(entry: dict) -> str:
-    """The source of a character-cache index entry: its "source", or "shared" (the shared folder's entries
-    were built before the field existed)."""
-    return str(entry.get("source") or "shared")
 
 
 SAMPLER_STREAM = 0x5A3D  # keeps the epoch draws' generator apart from the other (seed, ...) streams
@@ -416,7 +568,8 @@ class DrawnCharacterSampler:
     Parameters
     ----------
     group_characters : list of str
-        The character name of each dataset item (a mesh variant group).
+        The character name of each dataset item (a mesh variant group); read at every epoch, so it may
+        grow between epochs (`LazyCharacterDataset.group_characters`).
     names : list of str
         The training characters (n,) that `draws` index.
     draws : callable
@@ -433,9 +586,7 @@ class DrawnCharacterSampler:
     """
 
     def __init__(self, group_characters, names, draws, seed, rank=0, world_size=1):
-        self.items_of = {}
-        for item, character in enumerate(group_characters):
-            self.items_of.setdefault(character, []).append(item)
+        self.group_characters = group_characters
         self.names = list(names)
         self.draws = draws
         self.seed = int(seed)
@@ -446,8 +597,12 @@ class DrawnCharacterSampler:
         self.epoch = int(epoch)
 
     def epoch_items(self) -> np.ndarray:
-        """(s,) int64 dataset items of this epoch, all ranks together."""
-        items = [i for d in self.draws(self.epoch) for i in self.items_of.get(self.names[d], [])]
+        """(s,) int64 dataset items of this epoch, all ranks together (the order depends on the draw, not on
+        the items' numbers)."""
+        items_of: dict[str, list[int]] = {}
+        for item, character in enumerate(self.group_characters):
+            items_of.setdefault(character, []).append(item)
+        items = [i for d in self.draws(self.epoch) for i in items_of.get(self.names[d], [])]
         rng = np.random.default_rng([self.seed, SAMPLER_STREAM + 1, self.epoch])
         return rng.permutation(np.asarray(items, dtype=np.int64))
 
@@ -462,26 +617,20 @@ class DrawnCharacterSampler:
         return -(-len(self.epoch_items()) // self.world_size)
 
 
-def epoch_sampler(config: TrainConfig, context: DistributedContext, train_set: CageSampleDataset):
+def epoch_sampler(config: TrainConfig, context: DistributedContext, train_set):
     """The sampler of the training loop: without a sampling option, DistributedSampler over every mesh
-    (the old order); with one, `DrawnCharacterSampler` over `run_draws`' characters."""
+    (the old order); with one, `DrawnCharacterSampler` over the draws of `train_set`, a
+    `LazyCharacterDataset` (`training_set`)."""
     from training.device import make_sampler
 
     if not config.samples_by_source:
         return make_sampler(train_set, context, config.training_seed)
-    split = load_split(config)
-    draws = run_draws(config, split)
-    names, _, _ = split.train_strata()
-    if context.is_main:
-        pool, sources, generated = draw_pool(config, split)
-        shares = stratum_shares(sources, generated, config.source_weights, config.max_generated_share)
-        described = {f"{s}{' (generated)' if g else ''}": round(v, 4) for (s, g), v in shares.items()}
-        n_draws = config.samples_per_epoch or len(pool)
-        print(f"each epoch draws {n_draws} training characters, by source: {described}", flush=True)
+    if not isinstance(train_set, LazyCharacterDataset):
+        raise TypeError("a run that draws its epochs needs the LazyCharacterDataset of training_set")
     return DrawnCharacterSampler(
-        [group[0]["character"] for group in train_set.groups],
-        names,
-        draws.__getitem__,
+        train_set.group_characters,
+        train_set.names,
+        train_set.draws,
         config.training_seed,
         rank=context.rank,
         world_size=context.world_size,
@@ -516,40 +665,66 @@ def preprocess_options(config: TrainConfig, *, train_eps, validation_eps, **task
     return options, validation
 
 
-def preprocess_split(
-    split: Split, options, validation_options, config: TrainConfig, context: DistributedContext
-):
-    """Preprocess the training and validation characters (main rank in a pool; the others then read the
-    cache). Returns (train records, validation records, skipped: [{"character", "error"}]).
+def preprocess_characters(
+    paths: list[Path], options, config: TrainConfig, context: DistributedContext, collective: bool = True
+) -> tuple[list[dict], list[dict]]:
+    """Preprocess the characters `paths` (or read their samples from ``config.cache_dir``): (records,
+    skipped: [{"character", "error"}]).
 
-    A run that samples by source (`run_draws`) preprocesses only the training characters that one of its
-    epochs draws. Samples already in ``config.cache_dir`` (from an earlier run or session, either task:
-    cages and operators are keyed on content, `training.preprocess`) are read, not recomputed.
+    `collective`: every DDP rank calls at once; the main rank preprocesses in the pool (``--workers``),
+    the others wait and then read the cache. False: this process alone, in the pool. Samples already in
+    the cache (from an earlier run or session, either task: cages and operators are keyed on content,
+    `training.preprocess`) are read, not recomputed.
     """
     from training import preprocess
 
-    draws = run_draws(config, split)
-    if draws:  # only the characters some epoch of the run draws
-        drawn = set(np.concatenate(list(draws.values())).tolist())
-        split = dataclasses.replace(split, train=[p for i, p in enumerate(split.train) if i in drawn])
-    cache_dir = config.cache_dir
     log = print if context.is_main else (lambda message: None)
-    if context.is_main:
-        preprocess.preprocess_all(split.train, options, cache_dir, workers=config.workers, log=log)
-        preprocess.preprocess_all(
-            split.validation, validation_options, cache_dir, workers=config.workers, log=log
-        )
-    if context.distributed:
+    log(f"preprocess {options.task}: {len(paths)} characters (samples in the cache are read)")
+    if context.is_main or not collective:
+        records = preprocess.preprocess_all(paths, options, config.cache_dir, workers=config.workers, log=log)
+    if collective and context.distributed:
         dist.barrier()
-    train = preprocess.preprocess_all(split.train, options, cache_dir, workers=1, log=lambda m: None)
-    val = preprocess.preprocess_all(
-        split.validation, validation_options, cache_dir, workers=1, log=lambda m: None
-    )
-    skipped = [r for r in train + val if "error" in r]
+    if collective and not context.is_main:
+        records = preprocess.preprocess_all(paths, options, config.cache_dir, workers=1, log=lambda m: None)
+    skipped = [r for r in records if "error" in r]
     for record in skipped:
         log(f"skipped {record['character']}: {record['error']}")
-    train = [r for r in train if "error" not in r]
-    val = [r for r in val if "error" not in r]
-    if not train or not val:
-        raise ValueError(f"preprocessing left no training or validation samples; errors: {skipped[:3]}")
-    return train, val, skipped
+    return [r for r in records if "error" not in r], skipped
+
+
+def training_set(
+    config: TrainConfig, split: Split, options, group_records, context: DistributedContext
+) -> CageSampleDataset:
+    """The training dataset of a run, built from the split.
+
+    Without a sampling option every epoch is every training mesh, so every training character is
+    preprocessed now and the dataset is a `CageSampleDataset` of ``group_records(records)`` (the old
+    order). With one (`run_draws`), a `LazyCharacterDataset`: nothing is preprocessed yet, each epoch
+    preprocesses the characters it draws first (``--preprocess-only``: `LazyCharacterDataset.prepare`
+    of every epoch's). `options` is the training `training.preprocess.PreprocessOptions`.
+
+    Raises
+    ------
+    ValueError
+        Preprocessing left no training sample (without a sampling option).
+    """
+    kwargs = dataset_options(config, context)
+
+    def preprocess(paths, collective=True):
+        return preprocess_characters(paths, options, config, context, collective=collective)
+
+    if not config.samples_by_source:
+        records, skipped = preprocess(split.train)
+        if not records:
+            raise ValueError(f"preprocessing left no training samples; errors: {skipped[:3]}")
+        train_set = CageSampleDataset(group_records(records), **kwargs)
+        train_set.skipped = skipped
+        return train_set
+    draws = run_draws(config, split)
+    if context.is_main:
+        pool, sources, generated = draw_pool(config, split)
+        shares = stratum_shares(sources, generated, config.source_weights, config.max_generated_share)
+        described = {f"{s}{' (generated)' if g else ''}": round(v, 4) for (s, g), v in shares.items()}
+        n_draws = config.samples_per_epoch or len(pool)
+        print(f"each epoch draws {n_draws} training characters, by source: {described}", flush=True)
+    return LazyCharacterDataset(split.train, draws.__getitem__, preprocess, group_records, **kwargs)

@@ -25,23 +25,12 @@ from training.dataset import Split
 from training.device import DistributedContext
 
 SHIPPED_DIR = REPO_ROOT / "cagenet_engine" / "checkpoints"
-# Id prefixes of the training sources beyond the shared character folder (training/data/sources/);
-# every other split id is a path in the shared folder.
-SOURCE_PREFIXES = ("anny", "0ad", "stk")
-SHARED_SOURCE = "shared"
 
 
-def source_name(split_id: str) -> str:
-    """The training source of a split id: its first "/"-separated part when that is one of
-    `SOURCE_PREFIXES`, else "shared" (a path in the shared character folder; the split's own
-    `training.data.split.source_of` names the folders inside it instead)."""
-    prefix = split_id.split("/", 1)[0]
-    return prefix if prefix in SOURCE_PREFIXES else SHARED_SOURCE
-
-
-def training_sources(characters, ids: dict[str, str]) -> dict[str, int]:
-    """{source: number of `characters`} (sorted by source), `ids` mapping a character to its split id."""
-    return dict(sorted(Counter(source_name(ids[character]) for character in characters).items()))
+def training_sources(characters, sources: dict[str, str]) -> dict[str, int]:
+    """{source: number of `characters`} (sorted by source), `sources` mapping a character to its training
+    source (``Split.sources``: `training.data.split.character_source` of its index entry)."""
+    return dict(sorted(Counter(sources[character] for character in characters).items()))
 
 
 def hardware_description(context: DistributedContext) -> dict:
@@ -83,14 +72,18 @@ def training_record(
     result : dict
         `training.loop.run_epochs`' summary.
     rows : list of dict
-        The loss log's rows (per-epoch seconds and training loss).
+        The loss log's rows (per-epoch seconds, preprocessing seconds and training loss).
+    preprocess_seconds : float
+        Seconds of preprocessing before the first epoch (the validation characters, and the training
+        characters of a run that does not draw its epochs); the epochs' own (the rows'
+        ``preprocess_seconds``, the characters an epoch drew first) are added to it.
 
     Returns
     -------
     dict
         ``epochs_done``, ``stopped_by_time``, ``task``, ``trained_at``, ``data`` (folders, characters,
         sample and mesh counts, skipped characters, row subsampling, mean cage size),
-        ``training_sources`` ({source: training characters}, `source_name`), ``n_train_samples``,
+        ``training_sources`` ({source: training characters}, `training_sources`), ``n_train_samples``,
         ``epochs`` (epochs trained, the same as ``epochs_done``), ``hyper_parameters``,
         ``preprocess_seconds``, ``train_seconds``, ``best_epoch``, ``hardware``, ``curve``.
     """
@@ -114,11 +107,13 @@ def training_record(
             "validation_rows_subsampled": sum(not r["all_rows"] for r in val_records),
             "mean_cage_vertices": float(np.mean([r["cage_vertices"] for r in train_records])),
         },
-        "training_sources": training_sources(train_characters, split.ids),
+        "training_sources": training_sources(train_characters, split.sources),
         "n_train_samples": len(train_records),
         "epochs": result["epochs_done"],
         "hyper_parameters": {k: v for k, v in config.as_dict().items() if k not in ("resume", "ship")},
-        "preprocess_seconds": round(preprocess_seconds, 1),
+        "preprocess_seconds": round(
+            preprocess_seconds + sum(row.get("preprocess_seconds", 0.0) for row in rows), 1
+        ),
         "train_seconds": round(sum(row.get("seconds", 0.0) for row in rows), 1),
         "best_epoch": result["best"]["epoch"],
         "hardware": hardware_description(context),

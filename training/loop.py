@@ -296,7 +296,8 @@ def run_epochs(
         finite is skipped (and counted in the log's ``skipped_steps``).
     time_budget_s : float or None
         Stop after the epoch during which this many seconds have passed (a guard for the fixed CPU run),
-        recorded in the returned summary.
+        recorded in the returned summary. The seconds count the epochs' preprocessing too (a dataset's
+        ``set_epoch``, logged apart as ``preprocess_seconds``; ``seconds`` is the epoch's steps).
 
     Returns
     -------
@@ -308,9 +309,11 @@ def run_epochs(
     stopped_by_time = False
     last_val = None
     for epoch in range(first_epoch + 1, epochs + 1):
-        sampler.set_epoch(epoch)
-        if hasattr(dataset, "set_epoch"):
+        preparing = time.time()
+        if hasattr(dataset, "set_epoch"):  # first: a lazy dataset preprocesses the epoch's new characters
             dataset.set_epoch(epoch)
+        sampler.set_epoch(epoch)
+        preprocess_seconds = time.time() - preparing
         # per-(rank, epoch) generator: vertex subsets are reproducible and survive a resume exactly
         rng = np.random.default_rng([seed, context.rank, epoch])
         model.train()
@@ -337,6 +340,7 @@ def run_epochs(
             "epoch": epoch,
             "lr": optimizer.param_groups[0]["lr"],
             "seconds": time.time() - epoch_start,
+            "preprocess_seconds": preprocess_seconds,
             "skipped_steps": all_reduce_mean({"skipped": float(skipped)}, context)["skipped"],
         }
         row.update({f"train_{name}": value for name, value in means.items()})

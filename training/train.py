@@ -7,10 +7,12 @@
     python -m training.train skin --help                         # every option of a task
 
 The steps, the same for both tasks: read the configuration (`training.config`), join DDP when launched
-under torchrun and seed (`training.device`), resolve the split in the character cache and preprocess
-its characters (`training.dataset`, `training.preprocess`), optimise (`training.loop`), export the best
-validation epoch with its record (`training.export`). What differs between the tasks (model, loss,
-validation, parity check) is in `training.tasks.skin` and `training.tasks.seg`.
+under torchrun and seed (`training.device`), resolve the split in the character cache, preprocess the
+validation characters and build the training set (`training.dataset`, `training.preprocess`: every
+training character up front, or, when the epochs are drawn by source, each epoch's characters when it
+first draws them), optimise (`training.loop`), export the best validation epoch with its record
+(`training.export`). What differs between the tasks (model, loss, validation, parity check) is in
+`training.tasks.skin` and `training.tasks.seg`.
 
 Data: the character cache built by `python -m training.data.build` (``--data-dir``, default
 $CAGENET_CHARACTER_CACHE or out/characters), split by `training/split.json`.
@@ -43,7 +45,8 @@ def run(config: TrainConfig) -> dict:
     """Preprocess, train and export one task as `config` says.
 
     Returns the checkpoint's metadata["training"] with "metrics" (on the main rank; the other ranks
-    return epochs_done and stopped_by_time), or with ``preprocess_only`` the sample counts.
+    return epochs_done and stopped_by_time), or with ``preprocess_only`` the sample counts (every epoch's
+    characters preprocessed).
     """
     task = TASKS[config.task]
     context = setup_distributed(config.device)
@@ -53,18 +56,24 @@ def run(config: TrainConfig) -> dict:
     split = dataset.load_split(config)
     options, validation_options = task.preprocess_options(config)
     started = time.time()
-    records = dataset.preprocess_split(split, options, validation_options, config, context)
-    preprocess_seconds = time.time() - started
-    train_records, val_records, skipped = records
+    val_records, val_skipped = dataset.preprocess_characters(
+        split.validation, validation_options, config, context
+    )
+    if not val_records:
+        raise ValueError(f"preprocessing left no validation samples; errors: {val_skipped[:3]}")
+    train_set = dataset.training_set(config, split, options, task.training_groups, context)
+    lazy = isinstance(train_set, dataset.LazyCharacterDataset)
     if config.preprocess_only:
+        if lazy:
+            train_set.prepare_epochs(range(1, config.epochs + 1))
         return {
-            "train_samples": len(train_records),
+            "train_samples": len(train_set.records),
             "validation_samples": len(val_records),
-            "skipped": skipped,
+            "skipped": train_set.skipped + val_skipped,
         }
+    preprocess_seconds = time.time() - started
 
     dataset_kwargs = dataset.dataset_options(config, context)
-    train_set = dataset.CageSampleDataset(task.training_groups(train_records), **dataset_kwargs)
     val_set = dataset.CageSampleDataset([[r] for r in val_records], **dataset_kwargs)
     model, result, log = loop.train(
         model=task.build_model(config),
@@ -74,15 +83,17 @@ def run(config: TrainConfig) -> dict:
         step_loss=task.step_loss_factory(config, context.device),
         validate=lambda m: task.validation_metrics(m, val_set),
         best_key=task.BEST_KEY,
-        title=f"{config.task}: {len(train_set)} training meshes, {len(val_set)} validation meshes",
+        title=f"{config.task}: {train_set.description()}, {len(val_set)} validation meshes",
     )
     summary = {"epochs_done": result["epochs_done"], "stopped_by_time": result["stopped_by_time"]}
     if context.is_main:
+        if lazy:  # a resumed run adds the characters that its earlier epochs drew (read from the cache)
+            train_set.prepare_epochs(range(1, result["epochs_done"] + 1), collective=False)
         record = export.training_record(
             config=config,
             context=context,
             split=split,
-            records=records,
+            records=(train_set.records, val_records, train_set.skipped + val_skipped),
             n_train_meshes=len(train_set),
             n_validation_meshes=len(val_set),
             result=result,
