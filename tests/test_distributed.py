@@ -5,6 +5,8 @@ torchrun sets), wrap SkinNet with `device.wrap_model`, draw their samples with `
 and take one step of the real skinning loss (`training.tasks.skin.step_loss_factory`). DDP must give
 every rank the gradient of the mean of the two samples' losses, which is what one process computes on
 both samples, and after one Adam step the same parameters on every rank and in the single process.
+A lazy run's first epoch on two ranks: rank 0 preprocesses the drawn characters while rank 1 waits, and
+both add the same items and step through disjoint shares of the epoch.
 """
 
 import socket
@@ -155,3 +157,56 @@ def test_one_process_context_without_torchrun(monkeypatch):
     assert device.wrap_model(model, context) is model
     with pytest.raises(ValueError, match="device"):
         device.choose_device("tpu")
+
+
+def _lazy_worker(rank, world_size, port, arguments, results):
+    import os
+
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1",
+        MASTER_PORT=str(port),
+        RANK=str(rank),
+        WORLD_SIZE=str(world_size),
+        LOCAL_RANK=str(rank),
+    )
+    torch.set_num_threads(1)
+    from training import config, dataset
+    from training.tasks import skin
+
+    context = device.setup_distributed("cpu")
+    run = config.parse(["skin", *arguments])
+    split = dataset.load_split(run)
+    options, _ = skin.preprocess_options(run)
+    train_set = dataset.training_set(run, split, options, skin.training_groups, context)
+    sampler = dataset.epoch_sampler(run, context, train_set)
+    train_set.set_epoch(1)  # collective: rank 0 preprocesses, rank 1 waits and reads the cache
+    sampler.set_epoch(1)
+    results[rank] = {
+        "groups": list(train_set.group_characters),
+        "steps": [train_set.drawn_record(index)["path"] for index in sampler],
+        "drawn": sorted({train_set.names[i] for i in train_set.draws(1)}),
+    }
+    device.teardown_distributed()
+
+
+def test_ddp_ranks_of_a_lazy_run_add_the_same_characters_and_share_the_epoch(tmp_path, monkeypatch):
+    from test_training import TINY, write_cache
+
+    monkeypatch.setenv("CAGENET_MVC_BACKEND", "numpy")  # inherited by the spawned ranks
+    data_dir, split = write_cache(tmp_path / "characters", seeds=(0, 1, 2, 3))
+    arguments = [
+        "--data-dir", str(data_dir), "--split", str(split), "--cache-dir", str(tmp_path / "pre"),
+        "--work-dir", str(tmp_path / "w"), "--posed-variants", "0", "--samples-per-epoch", "2", *TINY,
+    ]  # fmt: skip
+    manager = mp.Manager()
+    results = manager.dict()
+    mp.spawn(_lazy_worker, args=(2, _free_port(), arguments, results), nprocs=2, join=True)
+    results = dict(results)
+    assert results[0]["groups"] == results[1]["groups"]  # the same items in the same order
+    assert sorted(results[0]["groups"]) == results[0]["drawn"]  # one rest pose of each drawn character
+    assert len(results[0]["steps"]) == len(results[1]["steps"]) == 1
+    assert sorted(results[0]["steps"] + results[1]["steps"]) == sorted(
+        str(path)
+        for path in (tmp_path / "pre" / "samples").glob("skin_*.npz")
+        if "synthetic_3" not in path.name
+    )
