@@ -11,6 +11,7 @@ which with one replica is a seeded shuffle. Gradients are averaged across proces
 from __future__ import annotations
 
 import dataclasses
+import datetime
 import os
 import random
 
@@ -19,6 +20,11 @@ import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import Dataset, DistributedSampler
+
+# The other ranks wait at a barrier while the main rank preprocesses (before the first epoch, and in a
+# run that draws its epochs at every epoch that draws new characters): NCCL's default of 10 minutes
+# would end a run whose epoch preprocesses more than that.
+COLLECTIVE_TIMEOUT = datetime.timedelta(hours=3)
 
 
 def seed_everything(seed: int) -> None:
@@ -100,7 +106,9 @@ def setup_distributed(device: str = "auto") -> DistributedContext:
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
     chosen = choose_device(device, local_rank)
     if world_size > 1 and not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if chosen.type == "cuda" else "gloo")
+        dist.init_process_group(
+            backend="nccl" if chosen.type == "cuda" else "gloo", timeout=COLLECTIVE_TIMEOUT
+        )
     return DistributedContext(rank=rank, world_size=world_size, local_rank=local_rank, device=chosen)
 
 
