@@ -700,8 +700,9 @@ def training_set(
     Without a sampling option every epoch is every training mesh, so every training character is
     preprocessed now and the dataset is a `CageSampleDataset` of ``group_records(records)`` (the old
     order). With one (`run_draws`), a `LazyCharacterDataset`: nothing is preprocessed yet, each epoch
-    preprocesses the characters it draws first (``--preprocess-only``: `LazyCharacterDataset.prepare`
-    of every epoch's). `options` is the training `training.preprocess.PreprocessOptions`.
+    preprocesses the characters it draws first (``--preprocess-only``:
+    `LazyCharacterDataset.prepare_epochs` of every epoch). `options` is the training
+    `training.preprocess.PreprocessOptions`.
 
     Raises
     ------
