@@ -113,7 +113,10 @@ def write_cache(folder, seeds=(0, 1, 2)):
     (folder / "index.json").write_text(json.dumps(index))
     names = sorted(index)
     split = folder / "split.json"
-    split.write_text(json.dumps({"train": names[:-1], "validation": names[-1:], "test": []}))
+    sources = {"anny": {"licence": "CC0-1.0"}, "synthetic": {"licence": "CC-BY-4.0"}}
+    split.write_text(
+        json.dumps({"train": names[:-1], "validation": names[-1:], "test": [], "sources": sources})
+    )
     return folder, split
 
 
@@ -453,6 +456,10 @@ def test_skin_training_resumes_exactly_exports_and_numpy_reproduces_it(cache, tm
     assert summary["metrics"]["validation"]["l1"] == metadata["metrics"]["validation"]["l1"]
     training = metadata["training"]
     assert training["training_sources"] == {"anny": 1, "shared": 1}  # see write_cache
+    assert training["licences"] == {  # the credit: data folder, its licence, training characters
+        "anny": {"licence": "CC0-1.0", "characters": 1},
+        "synthetic": {"licence": "CC-BY-4.0", "characters": 1},
+    }
     assert training["n_train_samples"] == training["data"]["train_samples"] == 4  # 2 x (rest + 1 posed)
     assert training["epochs"] == training["epochs_done"] == 2 and training["train_seconds"] > 0
     rows = loop.LossLog(straight / "log.csv", straight / "curves.png").rows()

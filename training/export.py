@@ -33,6 +33,27 @@ def training_sources(characters, sources: dict[str, str]) -> dict[str, int]:
     return dict(sorted(Counter(sources[character] for character in characters).items()))
 
 
+def training_licences(characters, ids: dict[str, str], split_file) -> dict[str, dict]:
+    """{data folder: {"licence", "characters"}} of the `characters` a network learned from.
+
+    The credit a checkpoint carries: the folder of each character's split id (`data_folder`) with the
+    licence the split file records for it under "sources" (CC-BY and CC-BY-SA data are credited wherever
+    something made from them is redistributed; README "Licences and attribution" names the authors).
+    A folder the split file does not list gets licence "unknown".
+    """
+    from training.data.split import data_folder
+
+    try:
+        listed = json.loads(Path(split_file).read_text()).get("sources", {})
+    except (OSError, ValueError):
+        listed = {}
+    counts = Counter(data_folder(ids[character]) for character in characters if character in ids)
+    return {
+        folder: {"licence": str(listed.get(folder, {}).get("licence", "unknown")), "characters": n}
+        for folder, n in sorted(counts.items())
+    }
+
+
 def hardware_description(context: DistributedContext) -> dict:
     """Where a run ran: host CPU, torch version, device(s) and process count, for checkpoint metadata."""
     description = {
@@ -83,7 +104,8 @@ def training_record(
     dict
         ``epochs_done``, ``stopped_by_time``, ``task``, ``trained_at``, ``data`` (folders, characters,
         sample and mesh counts, skipped characters, row subsampling, mean cage size),
-        ``training_sources`` ({source: training characters}, `training_sources`), ``n_train_samples``,
+        ``training_sources`` ({source: training characters}, `training_sources`), ``licences`` (training
+        characters and licence per data folder, `training_licences`), ``n_train_samples``,
         ``epochs`` (epochs trained, the same as ``epochs_done``), ``hyper_parameters``,
         ``preprocess_seconds``, ``train_seconds``, ``best_epoch``, ``hardware``, ``curve``.
     """
@@ -108,6 +130,7 @@ def training_record(
             "mean_cage_vertices": float(np.mean([r["cage_vertices"] for r in train_records])),
         },
         "training_sources": training_sources(train_characters, split.sources),
+        "licences": training_licences(train_characters, split.ids, config.split),
         "n_train_samples": len(train_records),
         "epochs": result["epochs_done"],
         "hyper_parameters": {k: v for k, v in config.as_dict().items() if k not in ("resume", "ship")},
