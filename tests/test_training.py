@@ -1110,3 +1110,28 @@ def test_a_lazy_run_preprocesses_each_epoch_s_new_characters_and_resumes_exactly
         assert record["n_train_samples"] == len(draws[1] | draws[2])  # one rest-pose sample each
         assert record["training_sources"] == {"anny": 1, "shared": len(draws[1] | draws[2]) - 1}
     assert records[0]["data"] == records[1]["data"]
+
+
+def test_init_from_starts_a_run_from_a_checkpoints_weights_and_refuses_another_architecture(tmp_path):
+    from training import train
+    from training.model import SegNet, SkinNet, export_checkpoint
+    from training.tasks import TASKS
+
+    torch.manual_seed(5)
+    start = SkinNet(k=16)
+    export_checkpoint(start, tmp_path / "start", {"training": {"untrained": True}})
+    run_config = config.parse(["skin", "--k", "16", "--init-from", str(tmp_path / "start")])
+    model = train.initial_model(TASKS["skin"], run_config)
+    for name, value in start.state_dict().items():
+        torch.testing.assert_close(model.state_dict()[name], value, rtol=0, atol=0, msg=name)
+    assert run_config.as_dict()["init_from"] == str(tmp_path / "start")
+    fresh = train.initial_model(TASKS["skin"], config.parse(["skin", "--k", "16"]))
+    assert any((fresh.state_dict()[n] != v).any() for n, v in start.state_dict().items())
+    export_checkpoint(SegNet(k=16), tmp_path / "seg", {"training": {"untrained": True}})  # width 64
+    with pytest.raises(ValueError, match="--init-from"):  # a seg checkpoint for a skin run
+        train.initial_model(
+            TASKS["skin"], config.parse(["skin", "--k", "16", "--init-from", str(tmp_path / "seg")])
+        )
+    narrow = config.parse(["seg", "--k", "16", "--width", "32", "--init-from", str(tmp_path / "seg")])
+    with pytest.raises(ValueError, match="architecture differs"):
+        train.initial_model(TASKS["seg"], narrow)

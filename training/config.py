@@ -85,6 +85,10 @@ class TrainConfig:
         warms the cache source by source.
     preprocess_only, ship : bool
         Stop after filling the preprocessing cache; copy the checkpoint to cagenet_engine/checkpoints/.
+    init_from : Path or None
+        Start from the weights of this engine checkpoint ('NAME' of NAME.npz + NAME.json, e.g. the
+        shipped cagenet_engine/checkpoints/skin) instead of a fresh initialisation: fine-tuning. Its
+        kind and architecture must be the run's.
     lr, epochs, halve_every, cage_faces, max_cage_faces, max_rows, posed_variants
         The preset options of both tasks (learning rate, its halving period in epochs, cage face budget
         and its ceiling, stored rows per mesh, posed copies per character).
@@ -121,6 +125,7 @@ class TrainConfig:
     limit_per_source: int = 0
     preprocess_only: bool = False
     ship: bool = False
+    init_from: Path | None = None
     lr: float | None = None
     epochs: int | None = None
     halve_every: int | None = None
@@ -309,6 +314,12 @@ class TrainConfig:
         )
         parser.add_argument(
             "--ship", action="store_true", help="copy the exported checkpoint to cagenet_engine/checkpoints/"
+        )
+        parser.add_argument(
+            "--init-from",
+            type=Path,
+            help="start from the weights of an engine checkpoint NAME (NAME.npz + NAME.json) of the same "
+            "kind and architecture, e.g. cagenet_engine/checkpoints/skin (fine-tuning; default: fresh)",
         )
         for name, value in cls.CPU_PRESET.items():
             parser.add_argument(

@@ -41,6 +41,33 @@ from training.device import seed_everything, setup_distributed, teardown_distrib
 from training.tasks import TASKS  # noqa: E402
 
 
+def initial_model(task, config: TrainConfig) -> torch.nn.Module:
+    """The task's fresh model, or with ``--init-from`` one holding that checkpoint's weights.
+
+    Raises ValueError when the checkpoint's kind or architecture is not the one the run builds.
+    """
+    model = task.build_model(config)
+    if config.init_from is None:
+        return model
+    from cagenet_engine.checkpoint import CheckpointError
+    from training.model import load_model
+
+    try:
+        loaded, _ = load_model(config.init_from, kind=config.task)
+    except CheckpointError as error:
+        raise ValueError(f"--init-from {config.init_from}: {error}") from error
+    own = {name: tuple(value.shape) for name, value in model.state_dict().items()}
+    theirs = {name: tuple(value.shape) for name, value in loaded.state_dict().items()}
+    if own != theirs:
+        raise ValueError(
+            f"--init-from {config.init_from}: its architecture differs from the run's "
+            f"({sorted(set(own.items()) ^ set(theirs.items()))[:3]} ...); train with the options it was "
+            "trained with"
+        )
+    model.load_state_dict(loaded.state_dict())
+    return model
+
+
 def run(config: TrainConfig) -> dict:
     """Preprocess, train and export one task as `config` says.
 
@@ -76,7 +103,7 @@ def run(config: TrainConfig) -> dict:
     dataset_kwargs = dataset.dataset_options(config, context)
     val_set = dataset.CageSampleDataset([[r] for r in val_records], **dataset_kwargs)
     model, result, log = loop.train(
-        model=task.build_model(config),
+        model=initial_model(task, config),
         config=config,
         context=context,
         dataset=train_set,
