@@ -142,7 +142,10 @@ def training_record(
         "hardware": hardware_description(context),
         "curve": {
             "epoch": [int(row["epoch"]) for row in rows],
-            "train_loss": [round(row["train_loss"], 6) for row in rows],
+            # None where an epoch's logged loss was not finite (the NaN of a bad target row, since fixed)
+            "train_loss": [
+                round(row["train_loss"], 6) if np.isfinite(row["train_loss"]) else None for row in rows
+            ],
         },
     }
 
