@@ -555,16 +555,16 @@ def diffusionnet_nocage_weights(vertices, faces, skeleton, checkpoint):
 def diffusionnet_nocage_face_labels(vertices, faces, checkpoint):
     """(m,) int64 face labels of the no-cage segmentation baseline (`python -m training.train seg --no-cage`).
 
-    HKS of the mesh's own eigenpairs, SegNet on the mesh vertices, face logits = mean of its corners'.
+    The net's input (HKS, or upright positions + HKS) on the mesh's own eigenpairs, SegNet on the mesh
+    vertices, face logits = mean of its corners'.
     Raises ValueError (bad mesh or checkpoint) or the operators' error on a mesh they cannot handle.
     """
     from cagenet_engine import CageOperators
-    from cagenet_engine import network as engine_network
 
     vertices = _check_points(vertices)
     faces = _check_faces(faces, len(vertices))
     net = _nocage_network(checkpoint, ("seg",))
     surface_vertices, surface_faces, surface_index = mesh_surface(vertices, faces)
     operators = CageOperators.compute(surface_vertices, surface_faces, k=net.k)
-    logits = net(operators, engine_network.segmentation_features(operators))[surface_index]
+    logits = net(operators, net.features(operators, surface_vertices))[surface_index]
     return logits[faces].mean(axis=1).argmax(axis=1).astype(np.int64)
