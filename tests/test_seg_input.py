@@ -6,6 +6,7 @@ that training and inference share, checkpoints that name their input, the shippe
 """
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -86,8 +87,10 @@ def test_segmentation_features_by_input_name():
         segmentation_features(operators, vertices, seg_input="xyz")
 
 
-# The shipped seg net's logits at five vertices of tall_sphere(), computed with k=128 by the engine
-# before the xyz input existed (commit 23b34d4): the shipped HKS net must keep giving them.
+# The HKS-only seg net shipped until 2026-12-18 (kept as tests/fixtures/checkpoints/seg_hks_2026_12_13):
+# its logits at five vertices of tall_sphere(), computed with k=128 by the engine before the xyz input
+# existed (commit 23b34d4). An HKS checkpoint must keep giving them.
+HKS_CHECKPOINT = Path(__file__).resolve().parent / "fixtures" / "checkpoints" / "seg_hks_2026_12_13"
 SHIPPED_VERTICES = [0, 57, 123, 250, 399]
 SHIPPED_LOGITS = np.array(
     [
@@ -100,8 +103,8 @@ SHIPPED_LOGITS = np.array(
 )
 
 
-def test_the_shipped_hks_net_loads_as_hks_and_gives_the_logits_it_gave():
-    net = SegNet.from_checkpoint(pipeline.DEFAULT_SEG_CHECKPOINT)
+def test_the_hks_net_shipped_before_loads_as_hks_and_gives_the_logits_it_gave():
+    net = SegNet.from_checkpoint(HKS_CHECKPOINT)
     assert net.seg_input == "hks" and seg_input_of(net.metadata) == "hks"
     vertices, faces = perturbed_sphere(400, seed=7)
     vertices = vertices * np.array([0.3, 0.3, 1.0])  # the cage the regression array was computed on
@@ -219,3 +222,10 @@ def test_an_xyz_segmentation_run_records_its_input_and_matches_numpy(tmp_path):
     assert metadata["training"]["hyper_parameters"]["seg_input"] == "xyz_hks"
     assert metadata["metrics"]["numpy_parity"]["max_abs_logit_difference"] < 1e-4
     assert SegNet.from_checkpoint(work / "seg").seg_input == "xyz_hks"
+
+
+def test_the_shipped_seg_net_reads_positions_and_credits_its_data():
+    net = SegNet.from_checkpoint(pipeline.DEFAULT_SEG_CHECKPOINT)
+    assert net.seg_input == "xyz_hks"
+    licences = net.metadata["training"]["licences"]
+    assert licences["0ad"]["licence"] == "CC-BY-SA-3.0" and licences["0ad"]["characters"] > 0
