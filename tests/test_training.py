@@ -1135,3 +1135,31 @@ def test_init_from_starts_a_run_from_a_checkpoints_weights_and_refuses_another_a
     narrow = config.parse(["seg", "--k", "16", "--width", "32", "--init-from", str(tmp_path / "seg")])
     with pytest.raises(ValueError, match="architecture differs"):
         train.initial_model(TASKS["seg"], narrow)
+
+
+def test_ship_replaces_the_shipped_checkpoint_only_when_validation_improves_on_the_same_samples(
+    cache, tmp_path, monkeypatch
+):
+    from training import export
+
+    shipped = tmp_path / "shipped"
+    monkeypatch.setattr(export, "SHIPPED_DIR", shipped)
+    base = [*data_arguments(cache), "--eps", "0.02", "--posed-variants", "1", "--epochs", "1", *TINY]
+    first = train.main(["skin", *base, "--work-dir", str(tmp_path / "first"), "--ship"])
+    assert first["shipped"] is True and "shipped_validation" not in first  # nothing shipped before
+    assert (shipped / "skin.npz").read_bytes() == (tmp_path / "first" / "skin.npz").read_bytes()
+    # The same run again: its validation equals the shipped net's on the same samples, not better.
+    again = train.main(["skin", *base, "--work-dir", str(tmp_path / "again"), "--ship"])
+    assert again["shipped"] is False
+    assert again["shipped_validation"]["l1"] == pytest.approx(first["metrics"]["validation"]["l1"], abs=1e-6)
+    assert (shipped / "skin.npz").read_bytes() == (tmp_path / "first" / "skin.npz").read_bytes()
+    # A shipped net made worse by hand (all weights zero: a flat distance prior) is replaced.
+    from training.model import SkinNet, export_checkpoint
+
+    worse = SkinNet(k=24)
+    for value in worse.state_dict().values():
+        value.zero_()
+    export_checkpoint(worse, shipped / "skin", {"training": {"untrained": True}})
+    third = train.main(["skin", *base, "--work-dir", str(tmp_path / "third"), "--ship"])
+    assert third["shipped"] is True
+    assert third["shipped_validation"]["l1"] > third["metrics"]["validation"]["l1"]

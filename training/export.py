@@ -157,8 +157,10 @@ def export_run(
     training: dict,
     validation: dict,
     parity: Callable[[torch.nn.Module, Path], dict],
+    incumbent: dict | None = None,
+    best_key: str = "",
 ) -> dict:
-    """Export `model` with its record, measure numpy parity on the written file, ship if asked.
+    """Export `model` with its record, measure numpy parity on the written file, ship if asked and better.
 
     Parameters
     ----------
@@ -170,6 +172,18 @@ def export_run(
         The best epoch's validation metrics.
     parity : callable
         ``parity(model, checkpoint path) -> dict`` comparing torch with the engine's numpy network.
+    incumbent : dict, optional
+        The shipped checkpoint's metrics on the same validation set (`train.shipped_validation`); with
+        ``config.ship`` the run replaces it only when ``validation[best_key]`` is lower (better) than
+        ``incumbent[best_key]``. None: nothing shipped yet, the run ships.
+    best_key : str
+        The validation entry the best epoch minimises (the task's BEST_KEY).
+
+    Returns
+    -------
+    dict
+        `training` with "metrics", and "shipped" (True, False, or None when ``config.ship`` was not given)
+        with "shipped_validation" (the incumbent's metrics) when there was one.
     """
     from training.model import export_checkpoint
 
@@ -183,9 +197,22 @@ def export_run(
     export_checkpoint(model, checkpoint, metadata)
     summary = dict(training, metrics=metadata["metrics"])
     print(json.dumps({"exported": str(checkpoint), "metrics": metadata["metrics"]}, default=str), flush=True)
+    summary["shipped"] = None
     if config.ship:
+        if incumbent is not None:
+            summary["shipped_validation"] = incumbent
+        if incumbent is not None and not validation[best_key] < incumbent[best_key]:
+            summary["shipped"] = False
+            print(
+                f"not shipped: validation {best_key} {validation[best_key]:.4f} is not better than the "
+                f"shipped checkpoint's {incumbent[best_key]:.4f} on the same validation set; {checkpoint} "
+                "has the run's checkpoint",
+                flush=True,
+            )
+            return summary
         SHIPPED_DIR.mkdir(parents=True, exist_ok=True)
         for suffix in (".npz", ".json"):
             shutil.copyfile(checkpoint.with_suffix(suffix), SHIPPED_DIR / f"{config.task}{suffix}")
+        summary["shipped"] = True
         print(f"shipped to {SHIPPED_DIR}", flush=True)
     return summary

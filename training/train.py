@@ -68,6 +68,23 @@ def initial_model(task, config: TrainConfig) -> torch.nn.Module:
     return model
 
 
+def shipped_validation(task, config: TrainConfig, val_set, device) -> dict | None:
+    """The shipped checkpoint's metrics on this run's validation set, None when none is shipped.
+
+    `--ship` replaces the shipped checkpoint only when the run's best epoch beats these on the same
+    samples (`export.export_run`): validation sets change between splits, so the numbers stored in the
+    shipped checkpoint's metadata are not comparable.
+    """
+    from training.model import load_model
+
+    path = export.SHIPPED_DIR / config.task
+    if not path.with_suffix(".npz").is_file():
+        return None
+    model, _ = load_model(path, kind=config.task, device=device)
+    model.eval()
+    return task.validation_metrics(model, val_set)
+
+
 def run(config: TrainConfig) -> dict:
     """Preprocess, train and export one task as `config` says.
 
@@ -127,12 +144,15 @@ def run(config: TrainConfig) -> dict:
             rows=log.rows(),
             preprocess_seconds=preprocess_seconds,
         )
+        incumbent = shipped_validation(task, config, val_set, context.device) if config.ship else None
         summary = export.export_run(
             model,
             config=config,
             training=record,
             validation=result["best"]["metrics"],
             parity=lambda m, path: task.parity(m, path, val_set),
+            incumbent=incumbent,
+            best_key=task.BEST_KEY,
         )
     teardown_distributed()
     return summary
