@@ -392,9 +392,9 @@ def test_bad_options_and_missing_data_are_refused(tmp_path):
 # preprocessing and a few real steps
 
 
-def test_preprocessing_is_cached_and_carries_the_ground_truth(cache):
-    path = sorted(cache["data"].glob("*.npz"))[0]
-    options = preprocess.PreprocessOptions(
+def tiny_skin_options():
+    """Skinning preprocessing options small enough for a unit test (300-face cages, k = 24)."""
+    return preprocess.PreprocessOptions(
         task="skin",
         eps_values=(0.02,),
         cage_faces=300,
@@ -403,6 +403,11 @@ def test_preprocessing_is_cached_and_carries_the_ground_truth(cache):
         max_rows=600,
         posed_variants=1,
     )
+
+
+def test_preprocessing_is_cached_and_carries_the_ground_truth(cache):
+    path = sorted(cache["data"].glob("*.npz"))[0]
+    options = tiny_skin_options()
     records = preprocess.preprocess_character(path, options, cache["pre"])
     assert [r["variant"].split("+")[0] for r in records] == ["rest", "pose1"]
     again = preprocess.preprocess_character(path, options, cache["pre"])
@@ -1033,15 +1038,7 @@ def test_loaded_samples_stay_within_the_memory_budget_and_read_back_the_same(cac
     from training.model import TorchOperators
 
     path = sorted(cache["data"].glob("*.npz"))[0]
-    options = preprocess.PreprocessOptions(
-        task="skin",
-        eps_values=(0.02,),
-        cage_faces=300,
-        max_cage_faces=400,
-        k=24,
-        max_rows=600,
-        posed_variants=1,
-    )
+    options = tiny_skin_options()
     records = preprocess.preprocess_character(path, options, cache["pre"])
     kwargs = dict(
         seed=0,
