@@ -95,7 +95,8 @@ def _one_step(model, samples, indices):
     return gradients, parameters
 
 
-def _worker(rank, world_size, port, results):
+def _join_as(rank, world_size, port):
+    """Set the environment torchrun would give process `rank` of `world_size`, one torch thread."""
     import os
 
     os.environ.update(
@@ -106,6 +107,10 @@ def _worker(rank, world_size, port, results):
         LOCAL_RANK=str(rank),
     )
     torch.set_num_threads(1)
+
+
+def _worker(rank, world_size, port, results):
+    _join_as(rank, world_size, port)
     from training.model import SkinNet
 
     context = device.setup_distributed("cpu")
@@ -160,16 +165,7 @@ def test_one_process_context_without_torchrun(monkeypatch):
 
 
 def _lazy_worker(rank, world_size, port, arguments, results):
-    import os
-
-    os.environ.update(
-        MASTER_ADDR="127.0.0.1",
-        MASTER_PORT=str(port),
-        RANK=str(rank),
-        WORLD_SIZE=str(world_size),
-        LOCAL_RANK=str(rank),
-    )
-    torch.set_num_threads(1)
+    _join_as(rank, world_size, port)
     from training import config, dataset
     from training.tasks import skin
 
