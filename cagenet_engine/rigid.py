@@ -78,14 +78,13 @@ def mesh_pieces(vertices, faces, *, part_ids=None) -> np.ndarray:
     size = n + int(welded.max()) + 1
     graph = coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(size, size))
     _, labels = connected_components(graph, directed=False)
-    _, pieces = np.unique(labels[:n], return_inverse=True)
-    order = np.full(int(pieces.max()) + 1, -1, np.int64)
-    first = np.unique(pieces, return_index=True)[1]
-    order[pieces[np.sort(first)]] = np.arange(len(first))
-    return order[pieces.reshape(-1)]
+    _, first, pieces = np.unique(labels[:n], return_index=True, return_inverse=True)
+    rank = np.empty(len(first), np.int64)
+    rank[np.argsort(first)] = np.arange(len(first))  # number the pieces by their first vertex
+    return rank[pieces.reshape(-1)]
 
 
-def _vertex_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+def vertex_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """(n,) float64: a third of the area of every face around each vertex."""
     areas = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
     return np.bincount(F.reshape(-1), np.repeat(areas / 3.0, 3), minlength=len(V))
@@ -129,6 +128,13 @@ def dominant_share(weights, vertex_areas, pieces) -> tuple[np.ndarray, np.ndarra
     return bone, share
 
 
+def _check_fraction(name: str, value, *, zero_allowed: bool) -> None:
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if not (number and (value >= 0.0 if zero_allowed else value > 0.0) and value <= 1.0):
+        interval = "[0, 1]" if zero_allowed else "(0, 1]"
+        raise ValueError(f"{name} must be a number in {interval}, got {value!r}")
+
+
 def rigid_part_weights(
     vertices,
     faces,
@@ -165,14 +171,11 @@ def rigid_part_weights(
     -------
     (n,B) float32 rows summing to 1 (one-hot on rigid pieces, unchanged elsewhere), or (weights, info).
     """
-    if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0.0 < share <= 1.0:
-        raise ValueError(f"share must be a number in (0, 1], got {share!r}")
+    _check_fraction("share", share, zero_allowed=False)
+    _check_fraction("max_area", max_area, zero_allowed=False)
+    _check_fraction("extent", extent, zero_allowed=True)
     if isinstance(min_faces, bool) or not isinstance(min_faces, (int, np.integer)) or min_faces < 1:
         raise ValueError(f"min_faces must be an int >= 1, got {min_faces!r}")
-    if isinstance(max_area, bool) or not isinstance(max_area, (int, float)) or not 0.0 < max_area <= 1.0:
-        raise ValueError(f"max_area must be a number in (0, 1], got {max_area!r}")
-    if isinstance(extent, bool) or not isinstance(extent, (int, float)) or not 0.0 <= extent <= 1.0:
-        raise ValueError(f"extent must be a number in [0, 1], got {extent!r}")
     V, F = validate_mesh(vertices, faces, name="mesh")
     W = np.asarray(weights, dtype=np.float64)
     if W.ndim != 2 or W.shape[0] != len(V) or W.shape[1] == 0:
@@ -181,7 +184,7 @@ def rigid_part_weights(
         raise ValueError("weights must be finite and >= 0")
     pieces = mesh_pieces(V, F, part_ids=part_ids)
     n_pieces = int(pieces.max()) + 1 if len(pieces) else 0
-    areas = _vertex_areas(V, F)
+    areas = vertex_areas(V, F)
     bone, piece_share = dominant_share(W, areas, pieces)
     piece_area = np.bincount(pieces, areas, minlength=n_pieces)
     area_share = piece_area / piece_area.sum() if piece_area.sum() > 0 else np.ones(n_pieces)

@@ -16,12 +16,21 @@ from pathlib import Path
 import numpy as np
 
 from cagenet_engine import metrics
-from cagenet_engine.rigid import RIGID_EXTENT, RIGID_MAX_AREA, rigid_part_weights
+from cagenet_engine.rigid import (
+    RIGID_EXTENT,
+    RIGID_MAX_AREA,
+    RIGID_MIN_FACES,
+    dominant_share,
+    mesh_pieces,
+    rigid_part_weights,
+    vertex_areas,
+)
 from training.data.character import load_character
 from training.evaluation.measure import split_characters
 from training.evaluation.store import weights_stem
 
 ROOT = Path(__file__).resolve().parents[1]
+ARTIST_RIGID = 0.95  # an artist's piece counts as weighted to one bone above this share
 
 
 def main(argv=None):
@@ -53,16 +62,18 @@ def main(argv=None):
         with np.load(path) as stored:
             predicted = stored["weights"].astype(np.float64)
         base = metrics.skinning_metrics(predicted, target)
-        # How rigid the artist made the pieces: share of the artist's own dominant bone.
-        _, truth = rigid_part_weights(
-            character.vertices, character.faces, target, part_ids=character.part_ids, return_pieces=True
-        )
+        # How rigid the artist made the pieces: the artist's own dominant bone carries >= ARTIST_RIGID of
+        # a piece of RIGID_MIN_FACES faces or more.
+        pieces = mesh_pieces(character.vertices, character.faces, part_ids=character.part_ids)
+        _, truth_share = dominant_share(target, vertex_areas(character.vertices, character.faces), pieces)
+        faces_per_piece = np.bincount(pieces[character.faces[:, 0]], minlength=len(truth_share))
+        counted = faces_per_piece >= RIGID_MIN_FACES
         row = {
             "name": relative_path,
             "hard": relative_path in hard,
             "base": base,
-            "pieces": int(truth["rigid"].size),
-            "artist_rigid": int(truth["rigid"].sum()),
+            "pieces": int(counted.sum()),
+            "artist_rigid": int((counted & (truth_share >= ARTIST_RIGID)).sum()),
         }
         for share in shares:
             rigid, info = rigid_part_weights(
@@ -85,7 +96,10 @@ def main(argv=None):
             + " ".join(f"{s}:{row[s][0]:.3f}/{row[s][2]:.2f}" for s in shares),
             flush=True,
         )
-    print()
+    print(
+        f"\npieces of {RIGID_MIN_FACES}+ faces: {sum(r['pieces'] for r in rows)}, the artists weighted "
+        f"{sum(r['artist_rigid'] for r in rows)} to one bone ({ARTIST_RIGID:.0%} of their weight or more)\n"
+    )
     print(
         "| characters | n | base L1 | base F1 | "
         + " | ".join(f"share {s}: L1 / F1 / rigid verts" for s in shares)
