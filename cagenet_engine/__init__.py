@@ -6,7 +6,7 @@ Public API (stable; see DESIGN.md):
     build_cage(vertices, faces, **options) -> Cage
     CageBinding(mesh_vertices, cage_vertices, cage_faces).to_mesh(cage_values)
     Skeleton(names, heads, tails, parents)
-    skin_weights(vertices, faces, skeleton, **options) -> (n, B) float32
+    skin_weights(vertices, faces, skeleton, **options) -> (n, B) float32 (bone heat or the network)
     segment(vertices, faces, **options) -> (n,) int, labels in SEGMENT_LABELS
 """
 
@@ -45,6 +45,9 @@ _EXPORTS = {
     "trained_cage_faces": "pipeline",
     "bones_outside_mesh": "pipeline",
     "rigid_part_weights": "rigid",
+    "bone_heat_weights": "heat",
+    "SKIN_METHODS": "pipeline",
+    "DEFAULT_SKIN_METHOD": "pipeline",
     "mesh_pieces": "rigid",
     "RIGGING_MAX_INFLUENCES": "pipeline",
     "RIGGING_PRUNE_THRESHOLD": "pipeline",

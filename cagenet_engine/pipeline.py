@@ -1,6 +1,10 @@
 """The public skinning and segmentation pipelines: mesh (+ skeleton) in, weights or labels out.
 
-One call runs CageNet end to end on a (wild) mesh given as one vertex/face array, every part together:
+Skinning has two methods (`skin_weights(method=...)`). The default, "heat", is bone heat on the mesh
+itself, welded and re-oriented so that soups and flipped faces work (`heat.bone_heat_weights`): on the
+characters no network was trained on it is closer to the artists' weights than the network (docs/RESULTS.md
+"Bone heat on the mesh"). "network", and segmentation, run CageNet end to end on a (wild) mesh given as
+one vertex/face array, every part together:
 
     validate -> unit box -> cage (build_cage) -> MVC binding (CageBinding) -> DiffusionNet operators on
     the cage (CageOperators, cached in `cache_dir`) -> features (HKS; volumetric bone distances and
@@ -24,6 +28,7 @@ import numpy as np
 from .cage import build_cage
 from .checkpoint import CheckpointError, checkpoint_paths
 from .features import DEFAULT_RESOLUTION, volumetric_bone_distance
+from .heat import bone_heat_weights
 from .mesh import normalise_unit_box, validate_mesh
 from .mvc import CageBinding
 from .network import (
@@ -64,6 +69,10 @@ _SKIN_STAGES = (
     ("validate", 0.01), ("cage", 0.15), ("operators", 0.25), ("features", 0.04), ("network", 0.07),
     ("mapping", 0.46), ("postprocess", 0.02),
 )
+_HEAT_STAGES = (("validate", 0.02), ("heat", 0.93), ("postprocess", 0.05))
+# skin_weights' methods: bone heat on the welded mesh (`heat.bone_heat_weights`), or the network on the cage
+SKIN_METHODS = ("heat", "network")
+DEFAULT_SKIN_METHOD = "heat"
 _SEGMENT_STAGES = (
     ("validate", 0.01), ("cage", 0.45), ("operators", 0.20), ("features", 0.01), ("network", 0.03),
     ("mapping", 0.28), ("postprocess", 0.02),
@@ -410,6 +419,7 @@ def skin_weights(
     checkpoint=None,
     distance_resolution: int | None = None,
     rigid_parts: bool = False,
+    method: str = DEFAULT_SKIN_METHOD,
     return_info: bool = False,
 ):
     """(n,B) float32 skinning weights of every mesh vertex to every bone, rows >= 0 summing to 1.
@@ -448,9 +458,16 @@ def skin_weights(
     rigid_parts : bool
         Every separate piece whose weight is mostly on one bone follows that bone alone (a sword, a
         helmet, a robot's plate; see `rigid.rigid_part_weights`), before the cap and the pruning.
+    method : str
+        One of SKIN_METHODS. "heat" (the default): bone heat on the mesh, welded and re-oriented so that
+        soups and flipped faces work (`heat.bone_heat_weights`); it needs no cage and no checkpoint, and
+        the cage options, `checkpoint` and `distance_resolution` are not used. "network": the trained
+        network on the cage (CageNet), carried to the mesh by mean value coordinates. On the validation
+        characters heat is the closer to the artists' weights (docs/RESULTS.md "Bone heat on the mesh").
     return_info : bool
-        Also return a dict: per-stage seconds under "seconds", cage facts, cache hit, part count, and
-        with `rigid_parts` the number of pieces and of rigid pieces ("pieces", "rigid_pieces").
+        Also return a dict: per-stage seconds under "seconds", the method, cage facts and cache hit
+        (network), weld facts (heat), part count, and with `rigid_parts` the number of pieces and of rigid
+        pieces ("pieces", "rigid_pieces").
 
     Returns
     -------
@@ -464,7 +481,9 @@ def skin_weights(
     CheckpointError
         No checkpoint shipped and none given, or one that does not match this code.
     """
-    stages = _Stages(_SKIN_STAGES, progress)
+    if method not in SKIN_METHODS:
+        raise ValueError(f"method must be one of {SKIN_METHODS}, got {method!r}")
+    stages = _Stages(_HEAT_STAGES if method == "heat" else _SKIN_STAGES, progress)
     if not isinstance(skeleton, Skeleton):
         raise ValueError(
             f"skeleton must be a cagenet_engine.Skeleton(names, heads, tails, parents), got "
@@ -476,6 +495,35 @@ def skin_weights(
         raise ValueError(f"rigid_parts must be True or False, got {rigid_parts!r}")
     unit_skeleton = skeleton.transformed(transform)
     _refuse_bones_far_outside(unit_skeleton, V_unit)
+    if method == "heat":
+        stages.start("heat")
+        weights, method_info = bone_heat_weights(V_unit, F, unit_skeleton, part_ids=ids, return_info=True)
+        method_info = {"heat": method_info, "n_parts": None if ids is None else int(len(np.unique(ids)))}
+    else:
+        weights, method_info = _network_weights(
+            V_unit, F, ids, unit_skeleton, skeleton, cage_faces, eps, cache_dir, checkpoint,
+            distance_resolution, stages,
+        )
+    stages.start("postprocess")
+    rigid_info = {}
+    if rigid_parts:
+        weights, pieces = rigid_part_weights(V_unit, F, weights, part_ids=ids, return_pieces=True)
+        rigid_info = {"pieces": int(pieces["rigid"].size), "rigid_pieces": int(pieces["rigid"].sum())}
+    weights = limit_influences(
+        weights, max_influences=max_influences, prune_threshold=prune_threshold
+    ).astype(np.float32)
+    stages.finish()
+    if not return_info:
+        return weights
+    info = {"seconds": stages.seconds, "method": method, **method_info, **rigid_info}
+    return weights, info
+
+
+def _network_weights(
+    V_unit, F, ids, unit_skeleton, skeleton, cage_faces, eps, cache_dir, checkpoint, distance_resolution,
+    stages,
+):
+    """skin_weights' "network" method up to the mesh softmax: ((n,B) float64 weights, info)."""
     path = _resolve_checkpoint(checkpoint, DEFAULT_SKIN_CHECKPOINT, "skinning", "training/train_skin.py")
     network = _load(path, (SkinNet, FixedSkinNet), "skin_weights")
     order = _fixed_bone_order(network, skeleton) if isinstance(network, FixedSkinNet) else None
@@ -502,25 +550,7 @@ def skin_weights(
         cage_logits[:, order] = fixed_logits
     stages.start("mapping")
     mesh_logits = _map_to_mesh(V_unit, cage, cage_logits)
-    stages.start("postprocess")
-    weights = softmax_rows(mesh_logits)
-    rigid_info = {}
-    if rigid_parts:
-        weights, pieces = rigid_part_weights(V_unit, F, weights, part_ids=ids, return_pieces=True)
-        rigid_info = {"pieces": int(pieces["rigid"].size), "rigid_pieces": int(pieces["rigid"].sum())}
-    weights = limit_influences(
-        weights, max_influences=max_influences, prune_threshold=prune_threshold
-    ).astype(np.float32)
-    stages.finish()
-    if not return_info:
-        return weights
-    info = {
-        "seconds": stages.seconds,
-        "checkpoint": str(path),
-        **_cage_info(cage, operators, ids),
-        **rigid_info,
-    }
-    return weights, info
+    return softmax_rows(mesh_logits), {"checkpoint": str(path), **_cage_info(cage, operators, ids)}
 
 
 def _fixed_bone_order(network: FixedSkinNet, skeleton: Skeleton) -> np.ndarray:

@@ -27,6 +27,7 @@ torch = pytest.importorskip("torch")
 model = pytest.importorskip("training.model")
 
 FAST = {"eps": 0.02, "cage_faces": 1000}
+NET = {**FAST, "method": "network"}  # skin_weights on the untrained network (the default is bone heat)
 pytestmark = pytest.mark.filterwarnings("ignore::cagenet_engine.pipeline.UntrainedCheckpointWarning")
 
 BONES = {  # name: (head, tail, parent) for wild_meshes.humanoid (about 1.8 units tall, feet at z = 0)
@@ -82,7 +83,7 @@ def first_run(mesh, checkpoints, cache_dir):
     V, F = mesh
     weights, info = skin_weights(
         V, F, make_skeleton(), checkpoint=checkpoints["skin"], cache_dir=cache_dir,
-        progress=lambda stage, fraction: calls.append((stage, fraction)), return_info=True, **FAST,
+        progress=lambda stage, fraction: calls.append((stage, fraction)), return_info=True, **NET,
     )
     return weights, info, calls
 
@@ -117,7 +118,7 @@ def test_bone_order_is_equivariant_and_operators_cache_hits(mesh, checkpoints, c
     order = [3, 0, 6, 1, 5, 2, 4]
     weights, info = skin_weights(
         V, F, make_skeleton(order), checkpoint=checkpoints["skin"], cache_dir=cache_dir,
-        return_info=True, **FAST,
+        return_info=True, **NET,
     )
     assert info["operators_cache_hit"] is True
     np.testing.assert_allclose(weights, first_run[0][:, order], atol=1e-5)
@@ -127,19 +128,19 @@ def test_a_triangle_soup_with_flipped_faces_gets_the_welded_meshes_weights(mesh,
     # The cage depends on the surface only, not on how its triangles are connected or oriented.
     V, F = mesh
     soup_V, soup_F = triangle_soup(V, F, flip_fraction=0.5, seed=1)
-    weights = skin_weights(soup_V, soup_F, make_skeleton(), checkpoint=checkpoints["skin"], **FAST)
+    weights = skin_weights(soup_V, soup_F, make_skeleton(), checkpoint=checkpoints["skin"], **NET)
     np.testing.assert_allclose(weights, first_run[0][F.ravel()], atol=1e-5)
 
 
 def test_fixed_skeleton_checkpoint_matches_bones_by_name(mesh, checkpoints):
     V, F = mesh
     order = [6, 5, 4, 3, 2, 1, 0]
-    in_order = skin_weights(V, F, make_skeleton(), checkpoint=checkpoints["fixed"], **FAST)
-    reordered = skin_weights(V, F, make_skeleton(order), checkpoint=checkpoints["fixed"], **FAST)
+    in_order = skin_weights(V, F, make_skeleton(), checkpoint=checkpoints["fixed"], **NET)
+    reordered = skin_weights(V, F, make_skeleton(order), checkpoint=checkpoints["fixed"], **NET)
     np.testing.assert_allclose(reordered, in_order[:, order], atol=1e-5)
     other = Skeleton(["root"], [[0, 0, 0.5]], [[0, 0, 1.5]], [-1])
     with pytest.raises(ValueError, match=r"lacks \['arm.L'"):
-        skin_weights(V, F, other, checkpoint=checkpoints["fixed"], **FAST)
+        skin_weights(V, F, other, checkpoint=checkpoints["fixed"], **NET)
 
 
 def test_max_influences_and_prune_threshold_are_honoured(mesh, checkpoints):
@@ -147,7 +148,7 @@ def test_max_influences_and_prune_threshold_are_honoured(mesh, checkpoints):
     V, F = mesh
     long_arm = make_skeleton(**{"arm.L": ((0.18, 0, 1.38), (0.95, 0, 1.3), 1)})
     weights = skin_weights(
-        V, F, long_arm, checkpoint=checkpoints["skin"], max_influences=2, prune_threshold=0.3, **FAST
+        V, F, long_arm, checkpoint=checkpoints["skin"], max_influences=2, prune_threshold=0.3, **NET
     )
     assert ((weights > 0).sum(axis=1) <= 2).all()
     assert (weights[weights > 0] >= 0.3).all()
@@ -167,7 +168,7 @@ def test_an_exception_in_progress_cancels(mesh, checkpoints):
 
     V, F = mesh
     with pytest.raises(Cancelled):
-        skin_weights(V, F, make_skeleton(), checkpoint=checkpoints["skin"], progress=progress, **FAST)
+        skin_weights(V, F, make_skeleton(), checkpoint=checkpoints["skin"], progress=progress, **NET)
     assert seen == ["validate", "cage", "operators"]
 
 
@@ -186,7 +187,7 @@ def test_segment_contract_and_face_labels(mesh, checkpoints):
     per_face = face_labels(F, logits)
     assert per_face.shape == (len(F),) and per_face.dtype == np.int64
     with pytest.raises(CheckpointError, match="holds a 'seg' network"):
-        skin_weights(V, F, make_skeleton(), checkpoint=checkpoints["seg"], **FAST)
+        skin_weights(V, F, make_skeleton(), checkpoint=checkpoints["seg"], **NET)
     with pytest.raises(CheckpointError, match="holds a 'skin' network"):
         segment(V, F, checkpoint=checkpoints["skin"], **FAST)
 
@@ -196,11 +197,11 @@ def test_missing_shipped_checkpoint_is_a_clear_error(mesh, tmp_path, monkeypatch
     monkeypatch.setattr(pipeline, "DEFAULT_SEG_CHECKPOINT", tmp_path / "seg")
     V, F = mesh
     with pytest.raises(CheckpointError, match=r"no trained skinning checkpoint ships.*checkpoint='path/to"):
-        skin_weights(V, F, make_skeleton(), **FAST)
+        skin_weights(V, F, make_skeleton(), **NET)
     with pytest.raises(CheckpointError, match="no trained segmentation checkpoint ships"):
         segment(V, F, **FAST)
     with pytest.raises(CheckpointError, match="does not exist"):
-        skin_weights(V, F, make_skeleton(), checkpoint=tmp_path / "nothing_here", **FAST)
+        skin_weights(V, F, make_skeleton(), checkpoint=tmp_path / "nothing_here", **NET)
 
 
 def test_bones_far_outside_the_mesh_are_refused_by_name(mesh, checkpoints):
@@ -208,13 +209,13 @@ def test_bones_far_outside_the_mesh_are_refused_by_name(mesh, checkpoints):
     # The mesh is 1.8 tall: 2.5 units to the side is far outside its box grown by 10%.
     stray = make_skeleton(**{"arm.L": ((2.5, 0, 1.4), (3.0, 0, 1.4), 1)})
     with pytest.raises(ValueError, match=r"1 of 7 bones lie entirely outside.*'arm.L'.*cannot take weight"):
-        skin_weights(V, F, stray, checkpoint=checkpoints["skin"], **FAST)
+        skin_weights(V, F, stray, checkpoint=checkpoints["skin"], **NET)
     # A skeleton in centimetres on a mesh in metres: every bone is far away.
     heads = np.array([BONES[name][0] for name in BONES]) * 100
     tails = np.array([BONES[name][1] for name in BONES]) * 100
     centimetres = Skeleton(list(BONES), heads, tails, [BONES[name][2] for name in BONES])
     with pytest.raises(ValueError, match="7 of 7 bones"):
-        skin_weights(V, F, centimetres, checkpoint=checkpoints["skin"], **FAST)
+        skin_weights(V, F, centimetres, checkpoint=checkpoints["skin"], **NET)
 
 
 def test_pole_targets_and_a_root_below_the_feet_are_found_not_refused(mesh):
@@ -271,6 +272,7 @@ def test_a_chain_the_mesh_hangs_on_outside_the_mesh_is_refused(mesh):
         ({"cage_faces": 10}, "cage_faces must be an int >= 100"),
         ({"eps": -1.0}, "eps must be a positive number"),
         ({"progress": "print"}, "progress must be a callable"),
+        ({"method": "bone heat"}, "method must be one of"),
     ],
 )
 def test_bad_input_is_refused_before_any_work(mesh, arguments, message):
@@ -326,7 +328,7 @@ def test_cage_budget_defaults_to_the_one_the_checkpoint_was_trained_with(mesh, t
     assert pipeline.trained_cage_faces(tmp_path / "missing") == pipeline.DEFAULT_CAGE_FACES
     V, F = mesh
     _, info = skin_weights(
-        V, F, make_skeleton(), checkpoint=tmp_path / "skin600", eps=0.02, return_info=True
+        V, F, make_skeleton(), checkpoint=tmp_path / "skin600", eps=0.02, method="network", return_info=True
     )
     assert 0.5 * trained_with <= info["cage"]["faces"] <= 2 * trained_with
 
@@ -337,10 +339,10 @@ def test_rigid_parts_is_rigid_part_weights_of_the_raw_weights(mesh, checkpoints,
     V, F = mesh
     weights, info = skin_weights(
         V, F, make_skeleton(), checkpoint=checkpoints["skin"], cache_dir=cache_dir, rigid_parts=True,
-        return_info=True, **FAST,
+        return_info=True, **NET,
     )
     expected, pieces = rigid_part_weights(V, F, first_run[0], return_pieces=True)
     np.testing.assert_allclose(weights, expected, atol=1e-5)
     assert info["pieces"] == pieces["rigid"].size and info["rigid_pieces"] == pieces["rigid"].sum()
     with pytest.raises(ValueError, match="rigid_parts"):
-        skin_weights(V, F, make_skeleton(), checkpoint=checkpoints["skin"], rigid_parts="yes", **FAST)
+        skin_weights(V, F, make_skeleton(), checkpoint=checkpoints["skin"], rigid_parts="yes", **NET)

@@ -1,0 +1,292 @@
+"""Bone heat on the mesh itself, made to survive wild input: `bone_heat_weights`.
+
+Bone heat (Baran and Popovic, "Automatic Rigging and Animation of 3D Characters", 2007; Blender's
+Automatic Weights) solves, for every bone b, (K + M H) w_b = M H p_b on the surface: K the cotangent
+stiffness, M the lumped (Voronoi) vertex areas, H = HEAT_SCALE / d^2 with d the vertex's distance to its
+nearest bone, p_b = 1 where b is that bone (ties share). Heat flows along the surface from where every
+vertex touches its nearest bone, so a weight changes across a joint rather than at the plane between two
+bones.
+
+Blender's own bone heat fails on exactly what Cage Skin is for: a triangle soup has no surface for the
+heat to flow along, a flipped face turns its distance upside down, and it reports failure or leaves
+vertices unweighted. Here:
+
+- vertices closer than WELD_FRACTION are one vertex (never across two parts); when that leaves most faces
+  on their own (a soup whose copies of a vertex have drifted apart), copies up to SOUP_WELD_FRACTION apart
+  are joined, nearest first, never two corners of one face;
+- faces are oriented consistently over every welded piece, and each piece is turned so that its normals
+  point away from the skeleton on average, whatever way the file had them: a flipped face reads like its
+  neighbours, and a piece modelled inside out reads like the rest (on the validation characters this
+  beats keeping the file's orientation, L1 0.597 against 0.613);
+- the distance is Blender's: the Euclidean distance to the bone divided by (1 + cos) / 2 of the angle
+  between the vertex normal and the direction from the bone, which keeps a bone from reaching through
+  to the far side of a thin part;
+- every vertex gets a weight: one in no usable face follows its nearest bone, and a row the small-weight
+  cut would empty keeps its uncut heat.
+
+There is no visibility test (Blender casts a ray from every vertex to every bone): tried in a first
+version of this solver, it made the test characters' L1 worse (0.359 against 0.383), and it costs a ray
+per vertex and bone.
+
+HEAT_SCALE = 4 was chosen with a first version of this solver (file orientation, no visibility) on the 34
+validation characters: L1 0.619 / 0.611 / 0.624 / 0.645 at 3 / 4 / 6 / 10 (docs/RESULTS.md "Bone heat
+on the mesh"). The cut of small weights is Blender's: below 0.025 a weight is dropped, from 0.025 to 0.05 it
+fades in, then each row is normalised.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse
+import scipy.sparse.linalg
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from .mesh import validate_mesh
+from .skeleton import Skeleton
+
+HEAT_SCALE = 4.0
+# Vertices closer than this fraction of the mesh's longest side are one vertex (Blender's Merge by
+# Distance default, 1e-4 m, is 5e-5 of a 2 m character).
+WELD_FRACTION = 1e-5
+# When more than this share of the faces shares no vertex after that weld, the mesh is a soup whose
+# copies of a vertex have drifted apart, and they are joined up to SOUP_WELD_FRACTION apart.
+LONE_FACE_SHARE = 0.5
+SOUP_WELD_FRACTION = 1e-2
+# Blender's cut of small weights (WEIGHT_LIMIT_END, WEIGHT_LIMIT_START): dropped below the first, faded in
+# up to the second.
+WEIGHT_CUT = (0.025, 0.05)
+_DISTANCE_FLOOR = 1e-4  # of the mesh's longest side: a vertex on a bone gets a large but finite heat
+_CHUNK = 4096  # vertices per block of the (n, B, 3) distance computation
+
+
+def _weld(V: np.ndarray, F: np.ndarray, radius: float, part_ids) -> np.ndarray:
+    """(n,) int64 representative of every vertex: connected components of 'closer than radius'."""
+    n = len(V)
+    if radius <= 0 or n < 2:
+        return np.arange(n)
+    pairs = cKDTree(V).query_pairs(radius, output_type="ndarray")
+    if part_ids is not None and len(pairs):
+        pairs = pairs[part_ids[pairs[:, 0]] == part_ids[pairs[:, 1]]]
+    graph = scipy.sparse.coo_matrix((np.ones(len(pairs), np.int8), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, labels = connected_components(graph, directed=False)
+    # represent every component by its first vertex
+    first = np.full(labels.max() + 1, n, np.int64)
+    np.minimum.at(first, labels, np.arange(n))
+    return first[labels]
+
+
+def _welded_faces(F: np.ndarray, representative: np.ndarray) -> np.ndarray:
+    W = representative[F]
+    keep = (W[:, 0] != W[:, 1]) & (W[:, 1] != W[:, 2]) & (W[:, 0] != W[:, 2])
+    return W[keep]
+
+
+def _lone_face_share(F: np.ndarray, n: int) -> float:
+    """Share of the faces that share no vertex with another face."""
+    if len(F) == 0:
+        return 0.0
+    uses = np.bincount(F.reshape(-1), minlength=n)
+    return float(np.mean((uses[F] == 1).all(axis=1)))
+
+
+def _weld_keeping_faces(V: np.ndarray, F: np.ndarray, radius: float, part_ids) -> np.ndarray:
+    """(n,) int64 representative of every vertex of a soup whose copies of a vertex have drifted apart.
+
+    Any two vertices closer than `radius` are joined, nearest first, except where the join would put two
+    corners of one face into one vertex (that would collapse the face)."""
+    n = len(V)
+    pairs = cKDTree(V).query_pairs(radius, output_type="ndarray")
+    if part_ids is not None and len(pairs):
+        pairs = pairs[part_ids[pairs[:, 0]] == part_ids[pairs[:, 1]]]
+    order = np.argsort(np.linalg.norm(V[pairs[:, 0]] - V[pairs[:, 1]], axis=1), kind="stable")
+    joins = pairs[order]
+    parent = list(range(n))
+    faces_of = [set() for _ in range(n)]
+    for face, corners in enumerate(F.tolist()):
+        for vertex in corners:
+            faces_of[vertex].add(face)
+
+    def root(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for a, b in joins.tolist():
+        ra, rb = root(a), root(b)
+        if ra == rb:
+            continue
+        small, large = (ra, rb) if len(faces_of[ra]) < len(faces_of[rb]) else (rb, ra)
+        if faces_of[small].isdisjoint(faces_of[large]):
+            parent[small] = large
+            faces_of[large] |= faces_of[small]
+            faces_of[small] = set()
+    roots = np.fromiter((root(i) for i in range(n)), np.int64, count=n)
+    first = np.full(n, n, np.int64)
+    np.minimum.at(first, roots, np.arange(n))
+    return first[roots]
+
+
+def weld_for_heat(vertices, faces, *, part_ids=None) -> tuple[np.ndarray, np.ndarray, float]:
+    """Weld a mesh for bone heat: (representative (n,), welded faces (k,3), weld fraction used).
+
+    First vertices closer than WELD_FRACTION of the mesh's longest side become one. If that leaves more
+    than LONE_FACE_SHARE of the faces sharing no vertex (a soup whose copies of a vertex do not coincide,
+    such as a jittered one), the copies are joined again up to SOUP_WELD_FRACTION apart, nearest first,
+    never two corners of one face together. Faces that collapse are dropped.
+    """
+    V, F = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
+    extent = float(np.ptp(V, axis=0).max()) if len(V) > 1 else 0.0
+    ids = None if part_ids is None else np.asarray(part_ids)
+    representative = _weld(V, F, WELD_FRACTION * extent, ids)
+    welded = _welded_faces(F, representative)
+    if _lone_face_share(welded, len(V)) <= LONE_FACE_SHARE or extent == 0:
+        return representative, welded, WELD_FRACTION
+    representative = _weld_keeping_faces(V, F, SOUP_WELD_FRACTION * extent, ids)
+    return representative, _welded_faces(F, representative), SOUP_WELD_FRACTION
+
+
+def _orient(V: np.ndarray, F: np.ndarray, skeleton: Skeleton) -> np.ndarray:
+    """Faces oriented consistently over each welded piece (`igl.bfs_orient`), and each piece turned so
+    that its normals point away from the nearest bones on average (area-weighted)."""
+    import igl
+
+    if len(F) == 0:
+        return F
+    oriented, component = igl.bfs_orient(np.ascontiguousarray(F, dtype=np.int64))
+    normals = np.cross(V[oriented[:, 1]] - V[oriented[:, 0]], V[oriented[:, 2]] - V[oriented[:, 0]])
+    centres = V[oriented].mean(axis=1)
+    outward = np.empty(len(centres))
+    for start in range(0, len(centres), _CHUNK):
+        c = centres[start:start + _CHUNK]
+        bone = skeleton.distances(c).argmin(axis=1)
+        closest, _ = skeleton.closest_points(c)
+        away = c - closest[np.arange(len(c)), bone]
+        outward[start:start + _CHUNK] = np.einsum("ij,ij->i", normals[start:start + _CHUNK], away)
+    flip = (np.bincount(component, outward, minlength=int(component.max()) + 1) < 0)[component]
+    oriented[flip] = oriented[flip][:, ::-1]
+    return oriented
+
+
+def _vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Unit vertex normals: the sum of the unit normals of the faces around (as Blender's bone heat)."""
+    face_normals = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    length = np.linalg.norm(face_normals, axis=1, keepdims=True)
+    face_normals = np.divide(face_normals, length, out=np.zeros_like(face_normals), where=length > 0)
+    normals = np.zeros_like(V)
+    for corner in range(3):
+        np.add.at(normals, F[:, corner], face_normals)
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    return np.divide(normals, length, out=np.zeros_like(normals), where=length > 0)
+
+
+def heat_distances(points, normals, skeleton: Skeleton) -> np.ndarray:
+    """(n,B) float64: Blender's bone heat distance, |x - c| / ((1 + cos) / 2 + 0.0005), c the closest point
+    of the bone and cos the cosine between the normal and x - c (a zero normal counts as cos = 0)."""
+    P = np.asarray(points, np.float64)
+    N = np.asarray(normals, np.float64)
+    heads, tails = skeleton.heads.astype(np.float64), skeleton.tails.astype(np.float64)
+    axis = tails - heads
+    length2 = np.maximum((axis * axis).sum(axis=1), 1e-300)
+    out = np.empty((len(P), skeleton.n_bones))
+    for start in range(0, len(P), _CHUNK):
+        p, nrm = P[start:start + _CHUNK], N[start:start + _CHUNK]
+        t = np.clip(np.einsum("nbk,bk->nb", p[:, None, :] - heads[None], axis) / length2, 0.0, 1.0)
+        offset = p[:, None, :] - (heads[None] + t[..., None] * axis[None])
+        distance = np.linalg.norm(offset, axis=2)
+        cosine = np.einsum("nbk,nk->nb", offset, nrm) / np.maximum(distance, 1e-300)
+        out[start:start + _CHUNK] = distance / (0.5 * (cosine + 1.001))
+    return out
+
+
+def _nearest_sources(distance: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(nearest distance (n,), p (n,B): 1 / ties on the nearest bones, 0 elsewhere)."""
+    nearest = distance.min(axis=1)
+    source = (distance <= nearest[:, None] * (1.0 + 1e-4)).astype(np.float64)
+    source /= source.sum(axis=1, keepdims=True)
+    return nearest, source
+
+
+def cut_small_weights(weights) -> np.ndarray:
+    """Blender's cut (WEIGHT_CUT) of an (n,B) heat solution, rows normalised; a row the cut would empty
+    keeps its uncut positive part, and a row with nothing positive is returned as zeros."""
+    W = np.clip(np.asarray(weights, np.float64), 0.0, None)
+    low, high = WEIGHT_CUT
+    cut = np.where(W >= high, W, np.where(W > low, (W - low) / (high - low) * high, 0.0))
+    totals = cut.sum(axis=1, keepdims=True)
+    empty = totals[:, 0] <= 0
+    cut[empty] = W[empty]
+    totals = cut.sum(axis=1, keepdims=True)
+    return np.divide(cut, totals, out=np.zeros_like(cut), where=totals > 0)
+
+
+def bone_heat_weights(
+    vertices, faces, skeleton: Skeleton, *, part_ids=None, heat_scale: float = HEAT_SCALE, return_info=False
+):
+    """(n,B) float64 bone heat weights of every vertex, rows >= 0 summing to 1 (see the module's notes).
+
+    Parameters
+    ----------
+    vertices : (n,3) float; faces : (m,3) int. Any scale: the heat is scale-free.
+    skeleton : Skeleton in the frame of the vertices.
+    part_ids : (n,) int, optional
+        Vertices of different parts are never welded together.
+    heat_scale : float
+        The constant of H = heat_scale / d^2: larger is closer to the nearest bone, smaller smoother.
+    return_info : bool
+        Also return {"weld_fraction", "welded_vertices", "welded_faces", "loose_vertices"}.
+    """
+    V, F = validate_mesh(vertices, faces, name="mesh")
+    if not isinstance(skeleton, Skeleton):
+        raise ValueError(f"skeleton must be a cagenet_engine.Skeleton, got {type(skeleton).__name__}")
+    if not np.isfinite(heat_scale) or heat_scale <= 0:
+        raise ValueError(f"heat_scale must be a positive number, got {heat_scale!r}")
+    n = len(V)
+    extent = float(np.ptp(V, axis=0).max()) if n > 1 else 1.0
+    representative, welded, fraction = weld_for_heat(V, F, part_ids=part_ids)
+    used = np.unique(welded)  # welded vertices in at least one face
+    local = np.full(n, -1, np.int64)
+    local[used] = np.arange(len(used))
+    # a welded vertex sits at the mean of the vertices it absorbed (a jittered soup's copies average out)
+    counts = np.bincount(representative, minlength=n).astype(np.float64)
+    means = np.stack([np.bincount(representative, V[:, k], minlength=n) for k in range(3)], axis=1)
+    Vu = means[used] / counts[used, None]
+    Fu = _orient(Vu, local[welded], skeleton)
+
+    weights_used = np.zeros((len(used), skeleton.n_bones))
+    if len(used):
+        import igl
+
+        stiffness = -igl.cotmatrix(Vu, Fu).tocsr()
+        stiffness.data = np.nan_to_num(stiffness.data, nan=0.0, posinf=0.0, neginf=0.0)
+        mass = np.nan_to_num(igl.massmatrix(Vu, Fu, igl.MASSMATRIX_TYPE_VORONOI).diagonal(), nan=0.0)
+        mass = np.clip(mass, 0.0, None)
+        distance = heat_distances(Vu, _vertex_normals(Vu, Fu), skeleton)
+        nearest, source = _nearest_sources(distance)
+        heat = mass * heat_scale / np.maximum(nearest, _DISTANCE_FLOOR * extent) ** 2
+        ridge = 1e-12 * max(float(heat.mean()), 1e-300)  # keeps rows of area-less vertices solvable
+        system = (stiffness + scipy.sparse.diags(heat + ridge)).tocsc()
+        solution = scipy.sparse.linalg.splu(system).solve(heat[:, None] * source)
+        weights_used = cut_small_weights(solution)
+        dead = weights_used.sum(axis=1) <= 0
+        weights_used[dead] = source[dead]
+
+    weights = np.empty((n, skeleton.n_bones))
+    rep_local = local[representative]
+    in_face = rep_local >= 0
+    weights[in_face] = weights_used[rep_local[in_face]]
+    loose = np.flatnonzero(~in_face)
+    if loose.size:
+        # a zero normal scales every distance alike: the nearest bone by the Euclidean distance
+        _, source = _nearest_sources(heat_distances(V[loose], np.zeros((loose.size, 3)), skeleton))
+        weights[loose] = source
+    if not return_info:
+        return weights
+    info = {
+        "weld_fraction": float(fraction),
+        "welded_vertices": int(len(np.unique(representative))),
+        "welded_faces": int(len(welded)),
+        "loose_vertices": int(loose.size),
+    }
+    return weights, info

@@ -1,0 +1,139 @@
+"""Bone heat on the mesh (cagenet_engine.heat): weights where the bones are, and the same weights on the
+wild forms of one mesh (soup, flipped faces, drifted copies, another scale)."""
+
+import numpy as np
+import pytest
+from test_pipeline import BONES, make_skeleton
+from wild_meshes import humanoid, triangle_soup
+
+from cagenet_engine import DEFAULT_SKIN_METHOD, SKIN_METHODS, bone_heat_weights, skin_weights
+from cagenet_engine.heat import (
+    SOUP_WELD_FRACTION,
+    WELD_FRACTION,
+    cut_small_weights,
+    heat_distances,
+    weld_for_heat,
+)
+from cagenet_engine.skeleton import Skeleton
+
+
+@pytest.fixture(scope="module")
+def mesh():
+    return humanoid(0)
+
+
+@pytest.fixture(scope="module")
+def clean(mesh):
+    V, F = mesh
+    return bone_heat_weights(V, F, make_skeleton(), return_info=True)
+
+
+def test_weights_contract_and_limbs_follow_their_bones(mesh, clean):
+    V, _ = mesh
+    weights, info = clean
+    assert weights.shape == (len(V), len(BONES)) and weights.dtype == np.float64
+    assert (weights >= 0).all()
+    np.testing.assert_allclose(weights.sum(axis=1), 1.0, atol=1e-9)
+    assert info["weld_fraction"] == WELD_FRACTION and info["loose_vertices"] == 0
+    names = list(BONES)
+    hand = V[:, 0] > 0.6  # far along the left arm
+    foot = (V[:, 2] < 0.3) & (V[:, 0] < -0.05)  # low on the right leg
+    head = V[:, 2] > 1.6
+    for where, bone in ((hand, "arm.L"), (foot, "leg.R"), (head, "head")):
+        assert where.any()
+        assert weights[where, names.index(bone)].min() > 0.9, bone
+    # the small-weight cut leaves few bones per vertex: most follow one, joints and overlapping clothes more
+    influences = (weights > 0).sum(axis=1)
+    assert np.mean(influences == 1) > 0.6 and influences.mean() < 2
+
+
+def test_a_flipped_soup_gets_the_welded_meshes_weights(mesh, clean):
+    V, F = mesh
+    soup_V, soup_F = triangle_soup(V, F, flip_fraction=0.5, seed=1)
+    weights = bone_heat_weights(soup_V, soup_F, make_skeleton())
+    np.testing.assert_allclose(weights, clean[0][F.ravel()], atol=1e-8)
+
+
+def test_an_inside_out_mesh_gets_the_same_weights(mesh, clean):
+    V, F = mesh
+    np.testing.assert_allclose(bone_heat_weights(V, F[:, ::-1], make_skeleton()), clean[0], atol=1e-8)
+
+
+def test_a_soup_whose_copies_drifted_apart_is_welded_again(mesh, clean):
+    V, F = mesh
+    soup_V, soup_F = triangle_soup(V, F, flip_fraction=0.0)
+    extent = np.ptp(V, axis=0).max()
+    drifted = soup_V + np.random.default_rng(3).normal(scale=5e-4 * extent, size=soup_V.shape)
+    weights, info = bone_heat_weights(drifted, soup_F, make_skeleton(), return_info=True)
+    assert info["weld_fraction"] == SOUP_WELD_FRACTION
+    assert info["welded_faces"] == len(F)  # no face collapsed
+    unwelded = np.abs(bone_heat_weights(drifted, soup_F, make_skeleton(), heat_scale=4.0) - weights).max()
+    assert unwelded == 0.0  # deterministic
+    assert np.abs(weights - clean[0][F.ravel()]).sum(axis=1).mean() < 0.05
+
+
+def test_the_heat_does_not_depend_on_the_scale(mesh, clean):
+    V, F = mesh
+    skeleton = make_skeleton()
+    big = Skeleton(skeleton.names, skeleton.heads * 100.0, skeleton.tails * 100.0, skeleton.parents)
+    np.testing.assert_allclose(bone_heat_weights(V * 100.0, F, big), clean[0], atol=1e-7)
+
+
+def test_parts_are_never_welded_together():
+    V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 0], [1, 0, 0], [0, -1, 0]], float)
+    F = np.array([[0, 1, 2], [3, 5, 4]])
+    representative, welded, _ = weld_for_heat(V, F)
+    assert representative.tolist() == [0, 1, 2, 0, 1, 5]
+    representative, _, _ = weld_for_heat(V, F, part_ids=[0, 0, 0, 1, 1, 1])
+    assert representative.tolist() == list(range(6))
+
+
+def test_loose_vertices_follow_their_nearest_bone():
+    skeleton = Skeleton(["a", "b"], [[0, 0, 0], [0, 0, 1]], [[0, 0, 1], [0, 0, 2]], [-1, 0])
+    V = np.array([[0.1, 0, 0.2], [0.2, 0, 0.3], [0.1, 0.2, 0.4], [0.3, 0, 1.8]])
+    weights, info = bone_heat_weights(V, np.array([[0, 1, 2]]), skeleton, return_info=True)
+    assert info["loose_vertices"] == 1
+    assert weights[3].tolist() == [0.0, 1.0]
+    assert weights[:3, 0].min() > 0.9
+
+
+def test_heat_distance_grows_behind_the_normal():
+    skeleton = Skeleton(["a"], [[0, 0, 0]], [[0, 0, 1]], [-1])
+    points = np.array([[1.0, 0, 0.5], [1.0, 0, 0.5], [1.0, 0, 0.5]])
+    normals = np.array([[1.0, 0, 0], [0, 1.0, 0], [-1.0, 0, 0]])
+    d = heat_distances(points, normals, skeleton)[:, 0]
+    np.testing.assert_allclose(d, [1 / (0.5 * 2.001), 1 / (0.5 * 1.001), 1 / (0.5 * 0.001)])
+
+
+def test_cut_small_weights_hand_made():
+    raw = np.array([[0.9, 0.06, 0.04, 0.0], [0.01, 0.02, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]])
+    cut = cut_small_weights(raw)
+    # 0.04 fades to (0.04 - 0.025) / 0.025 * 0.05 = 0.03; a row the cut empties keeps its raw weights
+    np.testing.assert_allclose(cut[0], np.array([0.9, 0.06, 0.03, 0.0]) / 0.99)
+    np.testing.assert_allclose(cut[1], [1 / 3, 2 / 3, 0, 0])
+    assert cut[2].tolist() == [0.0] * 4
+
+
+def test_skin_weights_runs_heat_by_default_without_a_checkpoint(mesh, clean, tmp_path):
+    V, F = mesh
+    assert DEFAULT_SKIN_METHOD == "heat" and SKIN_METHODS == ("heat", "network")
+    stages = []
+    weights, info = skin_weights(
+        V, F, make_skeleton(), checkpoint=tmp_path / "nothing_here", return_info=True,
+        progress=lambda stage, fraction: stages.append(stage),
+    )
+    assert weights.dtype == np.float32
+    np.testing.assert_allclose(weights, clean[0], atol=1e-6)
+    assert info["method"] == "heat" and "cage" not in info
+    assert stages == ["validate", "heat", "postprocess", "done"]
+
+
+@pytest.mark.parametrize("arguments, message", [
+    ({"method": "bones"}, "method must be one of"),
+    ({"heat_scale": 0.0}, "heat_scale must be a positive number"),
+])
+def test_bad_options_are_refused(mesh, arguments, message):
+    V, F = mesh
+    call = skin_weights if "method" in arguments else bone_heat_weights
+    with pytest.raises(ValueError, match=message):
+        call(V, F, make_skeleton(), **arguments)
