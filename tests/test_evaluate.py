@@ -287,7 +287,7 @@ def test_tables_count_failures_and_compare_wild_with_clean():
     assert "BBW (libigl + TetGen): not run (not installed)." in text
 
 
-def test_ours_runs_through_the_public_api_and_is_skipped_without_a_checkpoint(tmp_path):
+def test_the_network_runs_through_the_public_api_and_is_skipped_without_a_checkpoint(tmp_path):
     torch = pytest.importorskip("torch")
     from cagenet_engine.pipeline import UntrainedCheckpointWarning
     from training import model
@@ -296,13 +296,15 @@ def test_ours_runs_through_the_public_api_and_is_skipped_without_a_checkpoint(tm
     mesh = augment.WildMesh.from_arrays(V, F)
     options = {"skin_checkpoint": tmp_path / "missing", "skin_options": {}, "bbw_timeout": 1}
     with pytest.raises(measure.MethodUnavailable, match="does not exist"):
-        measure.run_skin_method("ours", mesh, two_bones(), options)
+        measure.run_skin_method("network", mesh, two_bones(), options)
+    heat = measure.run_skin_method("ours", mesh, two_bones(), options)  # bone heat needs no checkpoint
+    assert not heat.failed and heat.weights.shape == (len(V), 2)
     torch.manual_seed(0)
     label = {"training": {"untrained": True, "note": "test only: plumbing, not skinning"}}
     model.export_checkpoint(model.SkinNet(k=8), tmp_path / "skin", label)
     options.update(skin_checkpoint=tmp_path / "skin", skin_options={"cage_faces": 500})
     with pytest.warns(UntrainedCheckpointWarning):
-        result = measure.run_skin_method("ours", mesh, two_bones(), options)
+        result = measure.run_skin_method("network", mesh, two_bones(), options)
     assert not result.failed and result.weights.shape == (len(V), 2) and result.seconds > 0
     np.testing.assert_allclose(result.weights.sum(axis=1), 1.0, atol=1e-5)
 
@@ -324,15 +326,14 @@ def test_add_on_clean_up_and_the_no_cage_baseline_run_as_methods(tmp_path, monke
         "bbw_timeout": 1,
         "nocage_skin_checkpoint": tmp_path / "missing",
     }
-    with pytest.warns(UserWarning):
-        raw = measure.run_skin_method("ours", mesh, bones, options).weights
-        cleaned = measure.run_skin_method("ours_addon", mesh, bones, options).weights
+    raw = measure.run_skin_method("ours", mesh, bones, options).weights
+    cleaned = measure.run_skin_method("ours_addon", mesh, bones, options).weights
     assert ((cleaned > 0).sum(axis=1) <= RIGGING_MAX_INFLUENCES).all()
     assert cleaned[cleaned > 0].min() >= RIGGING_PRUNE_THRESHOLD
     np.testing.assert_allclose(cleaned.sum(axis=1), 1.0, atol=1e-5)
     assert np.abs(cleaned - raw).max() > 0 or raw[raw > 0].min() >= RIGGING_PRUNE_THRESHOLD
-    # The rigid methods post-process the same network run (kept for the mesh) instead of rerunning it.
-    from cagenet_engine import rigid_part_weights
+    # The rigid methods post-process the same skin_weights run (kept for the mesh) instead of rerunning it.
+    from cagenet_engine import limit_influences, rigid_part_weights
 
     calls = []
     real = cagenet_engine.skin_weights
@@ -344,9 +345,18 @@ def test_add_on_clean_up_and_the_no_cage_baseline_run_as_methods(tmp_path, monke
     assert ((both > 0).sum(axis=1) <= RIGGING_MAX_INFLUENCES).all()
     np.testing.assert_allclose(both.sum(axis=1), 1.0, atol=1e-5)
     other = augment.WildMesh.from_arrays(V + 0.01, F)
+    measure.run_skin_method("ours_rigid", other, bones, options)
+    assert calls == [1]  # a new mesh runs skin_weights again
+    # the network's methods are their own skin_weights run, post-processed like the add-on's defaults
     with pytest.warns(UserWarning):
-        measure.run_skin_method("ours_rigid", other, bones, options)
-    assert calls == [1]  # a new mesh runs the network again
+        network = measure.run_skin_method("network", other, bones, options).weights
+    network_defaults = measure.run_skin_method("network_addon_rigid", other, bones, options).weights
+    assert calls == [1, 1]
+    expected = limit_influences(
+        rigid_part_weights(other.vertices, F, network, part_ids=other.part_ids),
+        max_influences=RIGGING_MAX_INFLUENCES, prune_threshold=RIGGING_PRUNE_THRESHOLD,
+    )
+    np.testing.assert_allclose(network_defaults, expected, atol=1e-6)
 
     with pytest.raises(measure.MethodUnavailable, match="--no-cage"):
         measure.run_skin_method("nocage", mesh, bones, options)

@@ -32,6 +32,8 @@ SKIN_METHODS = (
     "ours_addon",
     "ours_rigid",
     "ours_addon_rigid",
+    "network",
+    "network_addon_rigid",
     "bone_heat",
     "bone_heat_merged",
     "nearest_bone",
@@ -46,6 +48,8 @@ METHOD_LABELS = {
     "ours_addon": "Cage Skin, add-on clean-up (4 bones, < 0.01 dropped)",
     "ours_rigid": "Cage Skin, rigid parts",
     "ours_addon_rigid": "Cage Skin, rigid parts and add-on clean-up",
+    "network": "Cage Skin's network (CageNet on the cage)",
+    "network_addon_rigid": "Cage Skin's network, rigid parts and add-on clean-up",
     "bone_heat": "Automatic Weights, as given",
     "bone_heat_merged": "Automatic Weights after Merge by Distance",
     "nearest_bone": "Nearest bone",
@@ -136,15 +140,17 @@ def run_skin_method(method, mesh, skeleton, options):
     raise ValueError(f"method must be one of {SKIN_METHODS}, got {method!r}")
 
 
-# Our methods are one network run and four post-processings: ours (raw softmax), ours_addon (the
-# add-on's cap and pruning), ours_rigid (`rigid_part_weights`), ours_addon_rigid (rigid, then cap and
-# pruning, the order of skin_weights(rigid_parts=True, max_influences=..., prune_threshold=...)).
-OURS_METHODS = ("ours", "ours_addon", "ours_rigid", "ours_addon_rigid")
+# Our methods are one skin_weights run per engine method and mesh, and post-processings of it: ours
+# (skin_weights' default method, bone heat, raw), ours_addon (the add-on's cap and pruning), ours_rigid
+# (`rigid_part_weights`), ours_addon_rigid (rigid, then cap and pruning, the order of
+# skin_weights(rigid_parts=True, max_influences=..., prune_threshold=...): the add-on's defaults); network
+# and network_addon_rigid: the same with skin_weights(method="network").
+OURS_METHODS = ("ours", "ours_addon", "ours_rigid", "ours_addon_rigid", "network", "network_addon_rigid")
 
 
 def _ours(method, mesh, skeleton, options):
-    """One of OURS_METHODS on one mesh; the raw network weights are computed once per mesh (kept in
-    options["ours_raw"] for the next method on the same mesh object)."""
+    """One of OURS_METHODS on one mesh; the raw weights of each engine method are computed once per mesh
+    (kept in options["ours_raw"] for the next method on the same mesh object)."""
     from cagenet_engine import (
         RIGGING_MAX_INFLUENCES,
         RIGGING_PRUNE_THRESHOLD,
@@ -154,7 +160,8 @@ def _ours(method, mesh, skeleton, options):
         skin_weights,
     )
 
-    memo = options.setdefault("ours_raw", {})
+    engine_method = "network" if method.startswith("network") else None
+    memo = options.setdefault("ours_raw", {}).setdefault(engine_method, {})
     if memo.get("mesh") is not mesh:
         memo.clear()
         kwargs = {
@@ -162,6 +169,8 @@ def _ours(method, mesh, skeleton, options):
             "checkpoint": options["skin_checkpoint"],
             **options["skin_options"],
         }
+        if engine_method is not None:
+            kwargs["method"] = engine_method
         start = time.perf_counter()
         try:
             memo["weights"] = skin_weights(mesh.vertices, mesh.faces, skeleton, **kwargs).astype(np.float64)
@@ -176,9 +185,9 @@ def _ours(method, mesh, skeleton, options):
         return baselines.BaselineResult(empty, memo["seconds"], True, [repr(memo["error"])])
     start = time.perf_counter()
     weights = memo["weights"]
-    if method in ("ours_rigid", "ours_addon_rigid"):
+    if method in ("ours_rigid", "ours_addon_rigid", "network_addon_rigid"):
         weights = rigid_part_weights(mesh.vertices, mesh.faces, weights, part_ids=mesh.part_ids)
-    if method in ("ours_addon", "ours_addon_rigid"):
+    if method in ("ours_addon", "ours_addon_rigid", "network_addon_rigid"):
         weights = limit_influences(
             weights, max_influences=RIGGING_MAX_INFLUENCES, prune_threshold=RIGGING_PRUNE_THRESHOLD
         )
