@@ -60,7 +60,11 @@ def main(button):
     armature, meshes = rigs.make_character()
     rigs.pose_with_action(armature)
     pose = pose_of(armature)
-    result = {"engine_before": engine_before, "cage_faces": scene.cagenet_skin.cage_faces}
+    result = {
+        "engine_before": engine_before,
+        "cage_faces": scene.cagenet_skin.cage_faces,
+        "method": scene.cagenet_skin.method,
+    }
     if button == "skin":
         press_skin_then_preview(armature, meshes, pose, result)
     elif button == "segment":

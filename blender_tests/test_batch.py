@@ -7,10 +7,11 @@ import sys
 from pathlib import Path
 
 import bpy
+import numpy as np
 import pytest
 import rigs
 
-from cagenet_addon import batch
+from cagenet_addon import batch, scene_io
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -43,6 +44,8 @@ def test_batch_rigs_each_shard_and_fails_loudly(library, tmp_path, checkpoints):
     assert "hero.glb" not in table
     assert "no armature with bones in the file" in table
     assert "2 files, 1 rigged, 1 failed" in table
+    # the default method, bone heat: its stage is printed, and no cage is built
+    assert "\n    bone heat\n" in first.stdout and "building the cage" not in first.stdout
     second = run_batch(*library, "--out", out, "--shard", "1/2", "--quiet")  # hero.glb
     assert second.returncode == 0, second.stdout + second.stderr
     assert "1 files, 1 rigged, 0 failed" in second.stdout
@@ -60,6 +63,21 @@ def test_batch_rigs_each_shard_and_fails_loudly(library, tmp_path, checkpoints):
     assert len(hero_meshes) >= 8
 
 
+def test_batch_method_network_rigs_with_the_network_on_the_cage(library, tmp_path, checkpoints):
+    out = tmp_path / "out"
+    done = run_batch(library[0], "--out", out, "--method", "network")  # char.blend
+    assert done.returncode == 0, done.stdout + done.stderr
+    stages = [line.strip() for line in done.stdout[: done.stdout.index("file ")].splitlines()[1:]]
+    assert {"building the cage", "network", "mapping to the mesh"} <= set(stages)
+    assert "bone heat" not in stages and re.search(r"char\.blend +ok", done.stdout)
+    bpy.ops.wm.open_mainfile(filepath=str(out / "char.blend"))
+    meshes = [o for o in bpy.data.objects if o.type == "MESH"]
+    assert len(meshes) == 8
+    for obj in meshes:
+        weights = scene_io.read_group_weights(obj, rigs.DEFORM_BONES)
+        np.testing.assert_allclose(weights.sum(axis=1), 1.0, atol=1e-5, err_msg=obj.name)
+
+
 def test_batch_refuses_bad_arguments(tmp_path):
     missing = run_batch(tmp_path / "nothing.glb", "--out", tmp_path)
     assert missing.returncode == 2 and "not found" in missing.stderr
@@ -68,6 +86,9 @@ def test_batch_refuses_bad_arguments(tmp_path):
     assert wrong.returncode == 2 and "notes.txt" in wrong.stderr
     shard = run_batch(tmp_path / "notes.txt", "--out", tmp_path, "--shard", "2/2")
     assert shard.returncode == 2 and "0 <= i < n" in shard.stderr
+    method = run_batch(tmp_path / "notes.txt", "--out", tmp_path, "--method", "cage")
+    assert method.returncode == 2 and "invalid choice: 'cage'" in method.stderr
+    assert "heat = bone heat on the mesh" in " ".join(run_batch("--help").stdout.split())
 
 
 def test_batch_runs_as_a_script_the_way_blender_python_does(tmp_path):

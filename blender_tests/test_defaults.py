@@ -4,7 +4,7 @@ Each run is a new process (default_session.py) that registers the add-on and pre
 `invoke` (as the panel does; in background mode it runs synchronously) with nothing of the engine loaded
 yet, so a reach into an engine submodule that only another test happened to load fails here. The
 checkpoints are the untrained test ones (conftest.py), whose recorded cage budget is what Cage Faces 0
-picks.
+picks for Segment and Show Cage; Skin's default method, bone heat, reads no checkpoint.
 """
 
 import json
@@ -41,6 +41,8 @@ def test_each_button_at_its_defaults_in_a_fresh_session(checkpoints, button):
     assert (result["frame"], result["action"], result["pose_position"]) == (1, "Walk", "POSE")
     assert result["pose_kept"]
     if button == "skin":
+        # the default method, as the operator's report names the one the engine ran
+        assert result["method"] == "heat" and "to 11 bones of 'Rig' by Bone Heat" in output
         assert "Skinned 8 objects" in output and len(result["groups"]) == 11
         assert result["preview_start"] == result["preview_stop"] == ["FINISHED"]
         assert result["preview_moves"] > 0.05 and result["pose_back"]

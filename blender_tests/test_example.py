@@ -17,7 +17,16 @@ def test_rig_knight_example_writes_blend_and_picture(tmp_path, checkpoints):
     skin_checkpoint, _ = checkpoints
     out = tmp_path / "example"
     result = subprocess.run(
-        [sys.executable, str(REPO / "examples" / "rig_knight.py"), "--out", str(out), "--cage-faces", "2000"],
+        [
+            sys.executable,
+            str(REPO / "examples" / "rig_knight.py"),
+            "--out",
+            str(out),
+            "--method",
+            "network",  # the path whose untrained checkpoint must be labelled as such
+            "--cage-faces",
+            "2000",
+        ],
         cwd=REPO,
         env={**os.environ, "CAGENET_SKIN_CHECKPOINT": str(skin_checkpoint)},
         capture_output=True,

@@ -43,7 +43,7 @@ def test_unregister_removes_everything_and_register_restores_it():
 def test_every_setting_and_operator_has_a_tooltip():
     settings = properties.CAGENET_PG_settings.bl_rna.properties
     names = [p.identifier for p in settings if p.identifier not in ("rna_type", "name")]
-    assert len(names) == 9
+    assert len(names) == 10
     for name in names:
         assert len(settings[name].description) > 20, name
     for cls in (*operators.CLASSES, preview.CAGENET_OT_preview):
@@ -67,6 +67,11 @@ def test_defaults_match_the_paper_the_engine_and_game_engines():
         cagenet_engine.RIGGING_PRUNE_THRESHOLD,
     )
     assert defaults.eps == inspect.signature(cagenet_engine.skin_weights).parameters["eps"].default
+    # the Skin methods are written out too: the engine's default and names, in its order
+    assert defaults.method == cagenet_engine.DEFAULT_SKIN_METHOD
+    assert tuple(identifier for identifier, _, _ in properties.SKIN_METHODS) == cagenet_engine.SKIN_METHODS
+    method = properties.CAGENET_PG_settings.bl_rna.properties["method"]
+    assert tuple(item.identifier for item in method.enum_items) == cagenet_engine.SKIN_METHODS
     for name in properties.CAGENET_PG_settings.__annotations__:
         expected = getattr(defaults, name)
         if isinstance(expected, float):  # FloatProperty stores float32
@@ -99,8 +104,9 @@ def test_panel_draws_every_button_and_setting():
     assert buttons == [
         f"object.{op}" for op in ("cagenet_skin", "cagenet_segment", "cagenet_preview", "cagenet_show_cage")
     ]
-    settings = {name for kind, name, _ in calls if kind == "prop"}
-    assert settings == set(properties.CAGENET_PG_settings.__annotations__)
+    settings = [name for kind, name, _ in calls if kind == "prop"]
+    assert set(settings) == set(properties.CAGENET_PG_settings.__annotations__)
+    assert settings[0] == "method"  # the first setting: it decides which of the others Skin uses
     armature = rigs.make_armature()
     rigs.select([armature], armature)
     bpy.ops.object.cagenet_preview(action="START")

@@ -110,7 +110,10 @@ def test_missing_checkpoint_file(character, monkeypatch):
     armature, meshes = character
     monkeypatch.setenv(SKIN_CHECKPOINT_ENV, "/nonexistent/skin.npz")
     rigs.select([*meshes, armature], armature)
+    bpy.context.scene.cagenet_skin.method = "network"
     assert_refused("/nonexistent/skin.npz does not exist")
+    bpy.context.scene.cagenet_skin.method = "heat"  # reads no checkpoint: the missing file does not stop it
+    assert bpy.ops.object.cagenet_skin() == {"FINISHED"}
 
 
 def test_mesh_without_faces_is_refused_by_the_engine(character, checkpoints):

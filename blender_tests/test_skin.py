@@ -70,10 +70,57 @@ def test_posing_the_armature_moves_every_part(skinned):
         np.testing.assert_allclose(moved, 0.2, atol=1e-4, err_msg=obj.name)
 
 
-def test_untrained_checkpoint_is_reported_as_such(skinned):
+def test_skin_at_its_defaults_uses_bone_heat_and_reads_no_checkpoint(skinned):
     *_, output = skinned
+    assert bpy.context.scene.cagenet_skin.method == cagenet_engine.DEFAULT_SKIN_METHOD == "heat"
+    assert "Skinned 8 objects" in output and "11 bones of 'Rig' by Bone Heat" in output
+    assert "untrained" not in output  # the untrained test checkpoint is set, and bone heat never reads it
+
+
+def test_untrained_checkpoint_is_reported_as_such_by_the_network_method(checkpoints, capfd):
+    armature, meshes = rigs.make_character()
+    bpy.context.scene.cagenet_skin.method = "network"
+    rigs.select([*meshes, armature], armature)
+    assert bpy.ops.object.cagenet_skin() == {"FINISHED"}
+    output = capfd.readouterr().out
     assert "Warning:" in output and "untrained" in output
-    assert "Skinned 8 objects" in output and "11 bones of 'Rig'" in output
+    assert "Skinned 8 objects" in output and "11 bones of 'Rig' by Network" in output
+
+
+# Stages each method reports to the progress callback, in order, between the add-on's own.
+ENGINE_STAGES = {
+    "heat": ["validate", "heat", "postprocess"],
+    "network": ["validate", "cage", "operators", "features", "network", "mapping", "postprocess"],
+}
+
+
+@pytest.mark.parametrize("method", ["heat", "network"])
+def test_skin_computes_what_the_engine_computes_by_the_chosen_method(checkpoints, method):
+    armature, meshes = rigs.make_character()
+    if method != "heat":  # heat is the default
+        bpy.context.scene.cagenet_skin.method = method
+    settings = settings_from_context(bpy.context)
+    assert settings.method == method
+    run = core.prepare_skin(armature, meshes, settings)
+    stages = []
+    run.compute(lambda stage, fraction: stages.append(stage))
+    assert [s for s in dict.fromkeys(stages) if s in core.ENGINE_STAGE_LABELS] == ENGINE_STAGES[method]
+    assert run.report.method == method
+    expected, info = cagenet_engine.skin_weights(
+        run.merged.vertices,
+        run.merged.faces,
+        cagenet_engine.Skeleton(run.names, run.heads, run.tails, run.parents),
+        part_ids=run.merged.part_ids,
+        eps=settings.eps,  # the panel's float32 0.01: the network's cage depends on it
+        max_influences=settings.max_influences,
+        prune_threshold=settings.prune_threshold,
+        rigid_parts=settings.rigid_parts,
+        checkpoint=settings.skin_checkpoint,
+        method=method,
+        return_info=True,
+    )
+    assert info["method"] == method and ("cage" in info) == (method == "network")
+    np.testing.assert_allclose(run.weights, expected, rtol=0.0, atol=1e-6)
 
 
 def test_with_nothing_selected_but_the_armature_it_skins_the_meshes_it_parents(skinned, capfd):
@@ -89,7 +136,8 @@ def test_locked_groups_and_other_groups_are_left_untouched(checkpoints):
     armature, meshes = rigs.make_character()
     head = bpy.data.objects["Head"]
     n = len(head.data.vertices)
-    locked = head.vertex_groups.new(name="head")
+    # a group the head's own weights do not need: bone heat (and Rigid Parts) put the whole Head on "head"
+    locked = head.vertex_groups.new(name="spine")
     locked.add(list(range(n)), 0.25, "REPLACE")
     locked.lock_weight = True
     custom = head.vertex_groups.new(name="cloth_pin")
@@ -97,7 +145,7 @@ def test_locked_groups_and_other_groups_are_left_untouched(checkpoints):
     rigs.select([*meshes, armature], armature)
     assert bpy.ops.object.cagenet_skin() == {"FINISHED"}
     weights, _ = bone_weights(head)
-    np.testing.assert_allclose(weights[:, rigs.DEFORM_BONES.index("head")], 0.25, atol=1e-6)
+    np.testing.assert_allclose(weights[:, rigs.DEFORM_BONES.index("spine")], 0.25, atol=1e-6)
     np.testing.assert_allclose(weights.sum(axis=1), 1.0, atol=1e-5)  # the others fill the remaining 0.75
     np.testing.assert_allclose(scene_io.read_group_weights(head, ["cloth_pin"])[:3, 0], 0.7, atol=1e-6)
 
@@ -139,9 +187,10 @@ SHIPPED_SKIN = Path(cagenet_engine.__file__).resolve().parent / "checkpoints" / 
 
 
 @pytest.mark.skipif(SHIPPED_SKIN.is_file(), reason="a trained checkpoint ships: covered by the next test")
-def test_without_a_shipped_checkpoint_skin_says_so_and_writes_nothing(monkeypatch):
+def test_without_a_shipped_checkpoint_the_network_says_so_and_writes_nothing(monkeypatch):
     monkeypatch.delenv(SKIN_CHECKPOINT_ENV, raising=False)
     armature, meshes = rigs.make_character()
+    bpy.context.scene.cagenet_skin.method = "network"
     rigs.select([*meshes, armature], armature)
     with pytest.raises(
         RuntimeError, match="no trained skinning checkpoint ships with this copy of Cage Skin"
@@ -150,10 +199,22 @@ def test_without_a_shipped_checkpoint_skin_says_so_and_writes_nothing(monkeypatc
     assert all(len(o.vertex_groups) == 0 and len(o.modifiers) == 0 for o in meshes)
 
 
-@pytest.mark.skipif(not SHIPPED_SKIN.is_file(), reason="needs the trained cagenet_engine/checkpoints/skin")
-def test_shipped_checkpoint_gives_each_limb_its_own_bones(monkeypatch):
-    monkeypatch.delenv(SKIN_CHECKPOINT_ENV, raising=False)  # every setting at its default
+@pytest.mark.parametrize(
+    "method",
+    [
+        "heat",
+        pytest.param(
+            "network",
+            marks=pytest.mark.skipif(
+                not SHIPPED_SKIN.is_file(), reason="needs the trained cagenet_engine/checkpoints/skin"
+            ),
+        ),
+    ],
+)
+def test_bone_heat_and_the_shipped_checkpoint_give_each_limb_its_own_bones(monkeypatch, method):
+    monkeypatch.delenv(SKIN_CHECKPOINT_ENV, raising=False)  # every setting but the method at its default
     armature, meshes = rigs.make_character()
+    bpy.context.scene.cagenet_skin.method = method
     rigs.select([*meshes, armature], armature)
     assert bpy.ops.object.cagenet_skin() == {"FINISHED"}
     expected = {
@@ -304,20 +365,22 @@ def skin_fingerprint(meshes):
     }
 
 
-def test_a_progress_callback_that_raises_cancels_before_any_write(checkpoints):
+@pytest.mark.parametrize("method", ["heat", "network"])
+def test_a_progress_callback_that_raises_cancels_before_any_write(checkpoints, method):
     armature, meshes = posed_character()
     meshes[0].vertex_groups.new(name="spine").add([0, 1], 0.5, "REPLACE")
+    bpy.context.scene.cagenet_skin.method = method
     before, state = skin_fingerprint(meshes), user_state(armature)
     stages = []
 
     def progress(stage, fraction):
         stages.append(stage)
-        if stage == "mapping":  # the engine's last long stage: everything but the writing is done
+        if stage == "postprocess":  # the engine's last stage: the weights are computed, not yet written
             raise core.Cancelled("the user pressed Esc")
 
     with pytest.raises(core.Cancelled):
         core.skin(armature, meshes, settings_from_context(bpy.context), progress)
-    assert stages[-3:] == ["features", "network", "mapping"]
+    assert stages[-2:] == ENGINE_STAGES[method][-2:]
     assert skin_fingerprint(meshes) == before
     assert_same_user_state(user_state(armature), state)
 

@@ -1,6 +1,6 @@
 """Headless batch: rig every given .blend / .fbx / .glb / .gltf file and save the result as a .blend.
 
-    python -m cagenet_addon.batch FILES... --out DIR [--shard i/n] [options]
+    python -m cagenet_addon.batch FILES... --out DIR [--shard i/n] [--method heat|network] [options]
     blender --background --python cagenet_addon/batch.py -- FILES... --out DIR [options]
 
 Each file is opened (or imported into an empty scene) and its meshes skinned to its armature (every mesh
@@ -31,6 +31,7 @@ import bpy  # noqa: E402  (bpy before the engine: both ship libembree4)
 from . import core  # noqa: E402
 from .properties import (  # noqa: E402
     SKIN_CHECKPOINT_ENV,
+    SKIN_METHODS,
     SkinSettings,
     environment_checkpoint,
 )
@@ -80,12 +81,22 @@ def build_parser():
         "from Cage Skin alone",
     )
     parser.add_argument(
+        "--method",
+        choices=[identifier for identifier, _, _ in SKIN_METHODS],
+        default=defaults.method,
+        help=f"how the weights are computed (default: {defaults.method}): heat = bone heat on the mesh, "
+        "welded and re-oriented so that soups and flipped faces work, no cage; network = the trained "
+        "network on a cage around the mesh (--cage-faces, --eps, --skin-checkpoint)",
+    )
+    parser.add_argument(
         "--cage-faces",
         type=int,
         default=defaults.cage_faces,
-        help="cage face budget; 0 (default) = the budget the network was trained with",
+        help="cage face budget (network); 0 (default) = the budget the network was trained with",
     )
-    parser.add_argument("--eps", type=float, default=defaults.eps, help="cage offset (unit-box units)")
+    parser.add_argument(
+        "--eps", type=float, default=defaults.eps, help="cage offset (unit-box units; network)"
+    )
     parser.add_argument(
         "--max-influences",
         type=int,
@@ -104,7 +115,7 @@ def build_parser():
     parser.add_argument(
         "--skin-checkpoint",
         default=None,
-        help=f"skinning checkpoint .npz (default: ${SKIN_CHECKPOINT_ENV} or the shipped one)",
+        help=f"skinning checkpoint .npz for the network (default: ${SKIN_CHECKPOINT_ENV} or the shipped one)",
     )
     parser.add_argument("--quiet", action="store_true", help="print only the summary table")
     return parser
@@ -239,6 +250,7 @@ def main(argv=None):
     index, count = args.shard
     files = files[index::count]
     settings = SkinSettings(
+        method=args.method,
         cage_faces=args.cage_faces,
         eps=args.eps,
         max_influences=args.max_influences,
@@ -253,7 +265,7 @@ def main(argv=None):
     def progress(stage, fraction):
         if not stages_seen or stages_seen[-1] != stage:
             stages_seen.append(stage)
-            print(f"    {stage}", flush=True)
+            print(f"    {core.stage_label(stage)}", flush=True)
 
     results = []
     for path in files:

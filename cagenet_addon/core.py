@@ -40,6 +40,24 @@ SEGMENT_COLOURS = (
     (0.55, 0.55, 0.55),
 )
 
+# What the status bar and the batch show for the stages the engine reports; the add-on's own stages
+# ("reading meshes", ...) are shown as they are named.
+ENGINE_STAGE_LABELS = {
+    "validate": "checking the mesh",
+    "cage": "building the cage",
+    "operators": "cage operators",
+    "features": "features",
+    "network": "network",
+    "mapping": "mapping to the mesh",
+    "heat": "bone heat",
+    "postprocess": "post-processing",
+}
+
+
+def stage_label(stage):
+    """The words shown for a stage named by the engine's or the add-on's progress callback."""
+    return ENGINE_STAGE_LABELS.get(stage, stage)
+
 
 class CageSkinError(Exception):
     """Input the user must fix; the message says what is wrong and what to do."""
@@ -60,6 +78,9 @@ class RunReport:
     n_vertices : int
     n_bones : int
         Bones skinned (0 for Segment and Show Cage).
+    method : str
+        The method the engine skinned by, one of cagenet_engine.SKIN_METHODS ("" for Segment and Show
+        Cage).
     seconds : float
         Wall time of the whole run.
     stage_seconds : dict of str -> float
@@ -71,6 +92,7 @@ class RunReport:
     objects: list = field(default_factory=list)
     n_vertices: int = 0
     n_bones: int = 0
+    method: str = ""
     seconds: float = 0.0
     stage_seconds: dict = field(default_factory=dict)
     warnings: list = field(default_factory=list)
@@ -445,7 +467,7 @@ class SkinRun:
                 without_bones(self.parents, keep),
             )
         with engine_warnings(self.report):
-            weights = cagenet_engine.skin_weights(
+            weights, info = cagenet_engine.skin_weights(
                 merged.vertices,
                 merged.faces,
                 skeleton,
@@ -457,6 +479,8 @@ class SkinRun:
                 rigid_parts=settings.rigid_parts,
                 progress=self.clock,
                 checkpoint=settings.skin_checkpoint,
+                method=settings.method,
+                return_info=True,
             )
         weights = np.asarray(weights, dtype=np.float32)
         if weights.shape != (len(merged.vertices), skeleton.n_bones) or not np.isfinite(weights).all():
@@ -467,6 +491,7 @@ class SkinRun:
         self.weights = np.zeros((len(merged.vertices), len(self.names)), dtype=np.float32)
         self.weights[:, keep] = weights
         self.report.n_bones = skeleton.n_bones
+        self.report.method = info["method"]
 
     def write(self, progress=None):
         """Write vertex groups, Armature modifier and parent on every mesh (main thread), in the rest pose.
@@ -655,6 +680,8 @@ def segment(meshes, settings, progress=None):
 def show_cage(scene, meshes, settings):
     """Build the cage of `meshes` (in the rest pose, as Skin reads them) and show it as a wireframe object.
 
+    It is the cage Skin with method "network" runs on (Cage Faces and Cage Offset); "heat" uses none.
+
     Returns
     -------
     cage_object : bpy.types.Object
@@ -668,7 +695,7 @@ def show_cage(scene, meshes, settings):
     meshes = check_meshes(meshes, report)
     with rest_position(posing_armatures(meshes)):
         merged = scene_io.merge_objects(meshes)
-    # the cage Skin would build: the same budget, so what is shown is what the network sees
+    # the cage Skin's network builds: the same budget, so what is shown is what the network sees
     cage_faces = settings.cage_faces or cagenet_engine.trained_cage_faces(settings.skin_checkpoint)
     cage = cagenet_engine.build_cage(
         merged.vertices, merged.faces, eps=settings.eps, target_faces=cage_faces, max_faces=2 * cage_faces

@@ -19,8 +19,10 @@ from contextlib import contextmanager
 import bpy
 
 from . import core
-from .properties import settings_from_context
+from .properties import SKIN_METHODS, settings_from_context
 
+# The name of each Skin method in the reports, as the panel shows it.
+METHOD_NAMES = {identifier: name for identifier, name, _ in SKIN_METHODS}
 # Seconds between two looks at the worker (status bar and progress updates).
 TIMER_SECONDS = 0.1
 # Events a running Skin or Segment lets through: looking around the viewport is harmless; every other
@@ -57,7 +59,7 @@ def progress_reporter(context, title):
         if shown:
             window_manager.progress_update(int(100 * min(max(fraction, 0.0), 1.0)))
             if workspace is not None:
-                workspace.status_text_set(f"{title}: {stage} ({fraction:.0%})")
+                workspace.status_text_set(f"{title}: {core.stage_label(stage)} ({fraction:.0%})")
 
     try:
         yield progress
@@ -254,7 +256,7 @@ class ModalRun:
         context.window_manager.progress_update(int(100 * fraction))
         if context.workspace is not None:
             context.workspace.status_text_set(
-                f"{self.title}: {self.worker.stage} ({fraction:.0%}) - Esc to cancel"
+                f"{self.title}: {core.stage_label(self.worker.stage)} ({fraction:.0%}) - Esc to cancel"
             )
 
     def _stop(self, context):
@@ -317,8 +319,8 @@ class CAGENET_OT_skin(EngineOperator, bpy.types.Operator):
     bl_idname = "object.cagenet_skin"
     bl_label = "Skin"
     bl_description = (
-        "Compute skinning weights for the selected meshes from the active armature, all parts in one cage, "
-        "and add the Armature modifier (Esc cancels)"
+        "Compute skinning weights for the selected meshes from the active armature, all parts together, "
+        "by the chosen Method, and add the Armature modifier (Esc cancels)"
     )
     bl_options = {"REGISTER", "UNDO"}
     title = "Skin"
@@ -332,7 +334,8 @@ class CAGENET_OT_skin(EngineOperator, bpy.types.Operator):
     def summarise(self, prepared, report):
         return (
             f"Skinned {len(report.objects)} objects ({report.n_vertices:,} vertices) to "
-            f"{report.n_bones} bones of '{prepared.armature.name}' in {report.seconds:.1f} s"
+            f"{report.n_bones} bones of '{prepared.armature.name}' by "
+            f"{METHOD_NAMES[report.method]} in {report.seconds:.1f} s"
         )
 
 
@@ -370,7 +373,8 @@ class CAGENET_OT_show_cage(bpy.types.Operator):
     bl_idname = "object.cagenet_show_cage"
     bl_label = "Show Cage"
     bl_description = (
-        "Show the cage that Skin and Segment run on, for the selected meshes, as a wireframe object"
+        "Show the cage that Segment, and Skin with Method Network, run on, for the selected meshes, as a "
+        "wireframe object"
     )
     bl_options = {"REGISTER", "UNDO"}
 

@@ -31,6 +31,7 @@ class CAGENET_PT_cage_skin(bpy.types.Panel):
 
         layout.use_property_split = True
         layout.use_property_decorate = False
+        layout.prop(props, "method")
         settings = layout.column(heading="Weights")
         settings.prop(props, "max_influences")
         settings.prop(props, "prune_threshold")

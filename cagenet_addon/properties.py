@@ -24,6 +24,24 @@ WRITE_MODES = (
     ("ADD", "Add", "Add the new weights onto the weights already in the bone vertex groups"),
 )
 
+# cagenet_engine.SKIN_METHODS, in that order, with what each does; the identifiers are the engine's, so
+# the setting goes to skin_weights(method=...) as it is (blender_tests/test_registration.py checks them).
+SKIN_METHODS = (
+    (
+        "heat",
+        "Bone Heat",
+        "Bone heat on the mesh itself, welded and re-oriented first so that triangle soups and flipped "
+        "faces work. The default: the closest to artists' weights on held-out characters, and it needs "
+        "no cage",
+    ),
+    (
+        "network",
+        "Network",
+        "The trained CageNet network on a cage around the mesh (Cage Faces and Cage Offset), carried to "
+        "the mesh",
+    ),
+)
+
 
 @dataclass(frozen=True)
 class SkinSettings:
@@ -31,10 +49,14 @@ class SkinSettings:
 
     Attributes
     ----------
+    method : str
+        How Skin computes the weights, one of cagenet_engine.SKIN_METHODS: "heat" (bone heat on the
+        welded, re-oriented mesh; no cage) or "network" (the network on the cage; see SKIN_METHODS).
     cage_faces : int
-        Face budget of the simplified cage; 0 uses the budget the network was trained with.
+        Face budget of the simplified cage (Segment, Show Cage, and Skin with "network"); 0 uses the
+        budget the network was trained with.
     eps : float
-        Cage offset in unit-box units (paper: 0.01).
+        Cage offset in unit-box units (paper: 0.01), for Show Cage and Skin with "network".
     max_influences : int
         Most bones per vertex; 0 keeps every bone.
     prune_threshold : float
@@ -54,6 +76,8 @@ class SkinSettings:
         Checkpoint .npz files; None uses the engine's shipped checkpoints.
     """
 
+    # cagenet_engine.DEFAULT_SKIN_METHOD, written out like the two below
+    method: str = "heat"
     cage_faces: int = 0
     eps: float = 0.01
     # cagenet_engine.RIGGING_MAX_INFLUENCES and RIGGING_PRUNE_THRESHOLD, written out because reading them
@@ -72,11 +96,18 @@ class SkinSettings:
 class CAGENET_PG_settings(bpy.types.PropertyGroup):
     """The panel's settings, stored per scene as `scene.cagenet_skin`."""
 
+    method: EnumProperty(
+        name="Method",
+        description="How Skin computes the weights",
+        items=SKIN_METHODS,
+        default=SkinSettings.method,
+    )
     cage_faces: IntProperty(
         name="Cage Faces",
-        description="Face budget of the cage the network runs on; 0 uses the budget the network was "
-        "trained with (the shipped one: 3000; the paper uses 12000). The cage grows up to twice this "
-        "when it does not enclose the mesh. Fewer faces: faster, coarser weights",
+        description="Face budget of the cage the networks run on (Segment, and Skin with Method "
+        "Network) and Show Cage shows; 0 uses the budget the network was trained with (the shipped one: "
+        "3000; the paper uses 12000). The cage grows up to twice this when it does not enclose the mesh. "
+        "Fewer faces: faster, coarser weights",
         default=SkinSettings.cage_faces,
         min=0,
         max=48000,
@@ -84,7 +115,8 @@ class CAGENET_PG_settings(bpy.types.PropertyGroup):
     eps: FloatProperty(
         name="Cage Offset",
         description="Distance of the cage from the mesh, as a fraction of the character's largest "
-        "dimension (the paper uses 0.01). It grows by itself until all parts are in one cage",
+        "dimension (the paper uses 0.01), for Show Cage and Skin with Method Network. It grows by "
+        "itself until all parts are in one cage",
         default=SkinSettings.eps,
         min=0.001,
         max=0.1,
@@ -188,6 +220,7 @@ def settings_from_context(context):
     props = context.scene.cagenet_skin
     skin_checkpoint, seg_checkpoint = checkpoint_paths(context)
     return SkinSettings(
+        method=props.method,
         cage_faces=props.cage_faces,
         eps=props.eps,
         max_influences=props.max_influences,

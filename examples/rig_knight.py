@@ -1,19 +1,21 @@
 """Re-rig the bundled wild Knight with Cage Skin, end to end, and draw the result.
 
     python examples/rig_knight.py [--character examples/knight/Knight.glb] [--out out/example]
+                                  [--method heat|network]
 
 1. Imports the character (KayKit Knight, CC0: 15 mesh parts, 7K vertices, 41 bones; armour, cape, four
    shields and three swords overlapping at the hands), removes every vertex group and Armature modifier
-   it came with, so the result is Cage Skin's alone, and skins all parts at once in one cage.
+   it came with, so the result is Cage Skin's alone, and skins all parts at once: by default with Cage
+   Skin's bone heat on the welded, re-oriented mesh; with `--method network`, by the network on one cage.
 2. Saves the rigged scene as OUT/knight_rigged.blend (open it in Blender and pose the rig).
 3. Runs Blender's own Automatic Weights (bone heat) on the same parts, as a user would, for comparison.
 4. Draws OUT/knight.png with matplotlib (headless bpy has no GPU to render with): the Cage Skin weights
    as colours on the character at rest, the character posed by one of its own animations through
    Cage Skin's weights (evaluated by Blender's depsgraph), and the parts Automatic Weights leaves empty.
 
-The weights come from the shipped checkpoint (`cagenet_engine/checkpoints/skin`) or $CAGENET_SKIN_CHECKPOINT;
-with none, the run stops with the engine's "no trained checkpoint" error. A checkpoint labelled untrained
-is stamped UNTRAINED on the picture.
+With `--method network` the weights come from the shipped checkpoint (`cagenet_engine/checkpoints/skin`)
+or $CAGENET_SKIN_CHECKPOINT; with none, the run stops with the engine's "no trained checkpoint" error. A
+checkpoint labelled untrained is stamped UNTRAINED on the picture.
 """
 
 import argparse
@@ -30,7 +32,12 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from cagenet_addon import batch, core, scene_io  # noqa: E402
-from cagenet_addon.properties import SKIN_CHECKPOINT_ENV, SkinSettings, environment_checkpoint  # noqa: E402
+from cagenet_addon.properties import (  # noqa: E402
+    SKIN_CHECKPOINT_ENV,
+    SKIN_METHODS,
+    SkinSettings,
+    environment_checkpoint,
+)
 
 DEFAULT_ACTION, DEFAULT_FRAME = "Cheer", 20
 
@@ -167,11 +174,19 @@ def main(argv=None):
     parser.add_argument("--out", type=Path, default=REPO / "out" / "example")
     parser.add_argument("--action", default=DEFAULT_ACTION, help="the character's animation to pose it with")
     parser.add_argument("--frame", type=int, default=DEFAULT_FRAME)
-    parser.add_argument("--cage-faces", type=int, default=SkinSettings().cage_faces)
+    parser.add_argument(
+        "--method",
+        choices=[identifier for identifier, _, _ in SKIN_METHODS],
+        default=SkinSettings().method,
+        help="heat: bone heat on the welded, re-oriented mesh; network: the network on a cage",
+    )
+    parser.add_argument("--cage-faces", type=int, default=SkinSettings().cage_faces, help="network only")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     settings = SkinSettings(
-        cage_faces=args.cage_faces, skin_checkpoint=environment_checkpoint(SKIN_CHECKPOINT_ENV)
+        method=args.method,
+        cage_faces=args.cage_faces,
+        skin_checkpoint=environment_checkpoint(SKIN_CHECKPOINT_ENV),
     )
 
     armature, meshes, removed = load_stripped(args.character)
