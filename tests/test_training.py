@@ -647,7 +647,9 @@ def test_no_cage_baseline_trains_on_the_mesh_and_only_the_evaluation_takes_its_c
     skeleton, _ = character.skeleton(deform_only=True)
     mesh = augment.WildMesh.from_character(character)
     with pytest.raises(CheckpointError, match="without a cage"):
-        skin_weights(mesh.vertices, mesh.faces, skeleton, checkpoint=work / "skin", cage_faces=300)
+        skin_weights(
+            mesh.vertices, mesh.faces, skeleton, checkpoint=work / "skin", cage_faces=300, method="network"
+        )
     clean = baselines.diffusionnet_nocage_weights(mesh.vertices, mesh.faces, skeleton, work / "skin")
     assert not clean.failed and clean.weights.shape == (len(mesh.vertices), skeleton.n_bones)
     np.testing.assert_allclose(clean.weights.sum(axis=1), 1.0, atol=1e-6)
