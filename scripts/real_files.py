@@ -17,7 +17,7 @@ so a crash costs one file), in a fresh empty scene:
    re-rig keeps the modifier; the add-on must reuse it, not add a second one);
 4. select every visible mesh (not the importer's bone display shapes) and the armature, armature active;
    press Show Cage (the first engine call of the process, as a user who looks at the cage first); press
-   Skin through `bpy.ops.object.cagenet_skin()` with the default settings (bone heat; the shipped checkpoints for Segment);
+   Skin through `bpy.ops.object.cagenet_skin()` with the default settings (bone heat since 2026-12-18);
    check the weights, modifier, parent, pose, action, frame, Pose Position, transforms and shape keys;
    undo once (`bpy.ops.ed.undo`: the stack is live in bpy-as-a-module after `ed.undo_push`, and the
    operators are called with undo=True so they push their step as a button press does) and check the
