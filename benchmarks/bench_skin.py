@@ -1,6 +1,9 @@
 """Benchmark of one whole `skin_weights` call on a ~20K-vertex multi-part character with ~50 bones.
 
-    .venv/bin/python benchmarks/bench_skin.py [--checkpoint NAME] [--repeats 2]
+    .venv/bin/python benchmarks/bench_skin.py [--checkpoint NAME] [--repeats 2] [--methods heat,network]
+
+Both methods run in the same process, side by side: "heat" (bone heat on the mesh, the default since
+2026-12-18) and "network" (the cage, MVC and the network: the default before).
 
 The character is generated (capsule body parts with five three-jointed fingers per hand, eyes inside the
 head, open clothes tubes around the body: 59 parts, ~21K vertices) and rigged with 52 bones. Prints the
@@ -127,6 +130,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", help="NAME of a skin checkpoint (NAME.npz + NAME.json)")
     parser.add_argument("--repeats", type=int, default=2, help="calls to time (the first compiles numba)")
+    parser.add_argument("--methods", default="heat,network", help="comma-separated skin_weights methods")
     args = parser.parse_args()
 
     V, F, part_ids, skeleton = rigged_character()
@@ -141,7 +145,7 @@ def main() -> None:
         warnings.simplefilter("ignore", UntrainedCheckpointWarning)
     print(f"peak RSS before the first call: {peak_rss_mib():.0f} MiB")
 
-    for repeat in range(args.repeats):
+    for method, repeat in [(m, r) for m in args.methods.split(",") for r in range(args.repeats)]:
         cpu_at_start = {}  # stage -> process CPU seconds (all threads) when it began
 
         def record(stage, fraction, cpu_at_start=cpu_at_start):
@@ -149,7 +153,8 @@ def main() -> None:
 
         started = time.perf_counter()
         weights, info = skin_weights(
-            V, F, skeleton, part_ids=part_ids, checkpoint=checkpoint, return_info=True, progress=record
+            V, F, skeleton, part_ids=part_ids, checkpoint=checkpoint, return_info=True, progress=record,
+            method=method,
         )
         wall = time.perf_counter() - started
         stages = list(cpu_at_start)
@@ -158,14 +163,18 @@ def main() -> None:
             for stage, after in zip(stages[:-1], stages[1:], strict=True)
         }
         label = "first call (includes numba compile or cache load)" if repeat == 0 else f"repeat {repeat}"
-        print(f"\n{label}: {wall:.2f} s end to end ({sum(cpu.values()):.2f} s CPU over all threads), "
-              f"peak RSS so far {peak_rss_mib():.0f} MiB, load average {os.getloadavg()[0]:.1f}")
+        print(f"\n{method}, {label}: {wall:.2f} s end to end "
+              f"({sum(cpu.values()):.2f} s CPU over all threads), peak RSS so far {peak_rss_mib():.0f} MiB, "
+              f"load average {os.getloadavg()[0]:.1f}")
         print(f"  {'stage':<12} {'wall s':>7} {'CPU s':>7}")
         for stage, seconds in info["seconds"].items():
             print(f"  {stage:<12} {seconds:7.2f} {cpu.get(stage, sum(cpu.values())):7.2f}")
-        print(f"  cage: {info['cage']}")
+        print(f"  cage: {info['cage']}" if method == "network" else f"  weld: {info['heat']}")
         assert weights.shape == (len(V), skeleton.n_bones) and np.allclose(weights.sum(axis=1), 1, atol=1e-5)
 
+    if "network" not in args.methods.split(","):
+        print(f"peak RSS: {peak_rss_mib():.0f} MiB")
+        return
     # The mapping stage computes MVC rows chunk by chunk and multiplies them by the (c,B) logits at once;
     # time the rows alone (one column) on the same cage to split it.
     V_unit, _ = normalise_unit_box(V)
