@@ -1,9 +1,12 @@
 """Benchmark of one whole `skin_weights` call on a ~20K-vertex multi-part character with ~50 bones.
 
     .venv/bin/python benchmarks/bench_skin.py [--checkpoint NAME] [--repeats 2] [--methods heat,network]
+                                              [--subdivide N]
 
 Both methods run in the same process, side by side: "heat" (bone heat on the mesh, the default since
-2026-12-18) and "network" (the cage, MVC and the network: the default before).
+2026-12-18) and "network" (the cage, MVC and the network: the default before). `--subdivide N` splits
+every triangle into four N times first (`igl.upsample`: N = 3 gives 1.3M vertices) to measure the heat's
+time and peak memory on a film-sized mesh; 2026-12-18, heat alone, 1 thread: 56 s and 3.9 GiB peak RSS.
 
 The character is generated (capsule body parts with five three-jointed fingers per hand, eyes inside the
 head, open clothes tubes around the body: 59 parts, ~21K vertices) and rigged with 52 bones. Prints the
@@ -131,9 +134,17 @@ def main() -> None:
     parser.add_argument("--checkpoint", help="NAME of a skin checkpoint (NAME.npz + NAME.json)")
     parser.add_argument("--repeats", type=int, default=2, help="calls to time (the first compiles numba)")
     parser.add_argument("--methods", default="heat,network", help="comma-separated skin_weights methods")
+    parser.add_argument("--subdivide", type=int, default=0, help="split every triangle into 4, N times")
     args = parser.parse_args()
 
     V, F, part_ids, skeleton = rigged_character()
+    if args.subdivide:
+        import igl
+
+        faces_before = len(F)
+        V, F = igl.upsample(V, F, number_of_subdivs=args.subdivide)
+        part_ids = None  # upsample renumbers the vertices; the parts stay separate components
+        print(f"subdivided {args.subdivide} times: {faces_before} -> {len(F)} faces")
     print(f"character: {len(V)} vertices, {len(F)} faces, {len(np.unique(part_ids))} parts, "
           f"{skeleton.n_bones} bones")
     folder = tempfile.TemporaryDirectory()

@@ -58,6 +58,7 @@ SOUP_WELD_FRACTION = 1e-2
 WEIGHT_CUT = (0.025, 0.05)
 _DISTANCE_FLOOR = 1e-4  # of the mesh's longest side: a vertex on a bone gets a large but finite heat
 _CHUNK = 4096  # vertices per block of the (n, B, 3) distance computation
+_BONE_BLOCK = 16  # bones per block of the solve
 
 
 def _weld(V: np.ndarray, F: np.ndarray, radius: float, part_ids) -> np.ndarray:
@@ -200,20 +201,30 @@ def heat_distances(points, normals, skeleton: Skeleton) -> np.ndarray:
     return out
 
 
-def _nearest_sources(distance: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(nearest distance (n,), p (n,B): 1 / ties on the nearest bones, 0 elsewhere)."""
-    nearest = distance.min(axis=1)
-    source = (distance <= nearest[:, None] * (1.0 + 1e-4)).astype(np.float64)
-    source /= source.sum(axis=1, keepdims=True)
-    return nearest, source
+def _nearest_bones(points, normals, skeleton: Skeleton) -> tuple[np.ndarray, np.ndarray]:
+    """(nearest heat distance (n,) float64, ties (n,B) bool: the bones within 1e-4 of it), `heat_distances`
+    block by block so that no (n,B) float64 array is held."""
+    n = len(points)
+    nearest = np.empty(n)
+    ties = np.empty((n, skeleton.n_bones), bool)
+    for start in range(0, n, _CHUNK):
+        block = slice(start, start + _CHUNK)
+        distance = heat_distances(points[block], normals[block], skeleton)
+        nearest[block] = distance.min(axis=1)
+        ties[block] = distance <= nearest[block, None] * (1.0 + 1e-4)
+    return nearest, ties
 
 
 def cut_small_weights(weights) -> np.ndarray:
-    """Blender's cut (WEIGHT_CUT) of an (n,B) heat solution, rows normalised; a row the cut would empty
-    keeps its uncut positive part, and a row with nothing positive is returned as zeros."""
-    W = np.clip(np.asarray(weights, np.float64), 0.0, None)
+    """Blender's cut (WEIGHT_CUT) of an (n,B) heat solution, rows normalised, in the input's float type;
+    a row the cut would empty keeps its uncut positive part, and a row with nothing positive is returned
+    as zeros."""
+    W = np.asarray(weights)
+    W = np.clip(W if np.issubdtype(W.dtype, np.floating) else W.astype(np.float64), 0.0, None)
     low, high = WEIGHT_CUT
-    cut = np.where(W >= high, W, np.where(W > low, (W - low) / (high - low) * high, 0.0))
+    cut = np.where(W >= high, W, 0.0).astype(W.dtype)
+    fading = (W > low) & (W < high)
+    cut[fading] = (W[fading] - low) / (high - low) * high
     totals = cut.sum(axis=1, keepdims=True)
     empty = totals[:, 0] <= 0
     cut[empty] = W[empty]
@@ -224,7 +235,7 @@ def cut_small_weights(weights) -> np.ndarray:
 def bone_heat_weights(
     vertices, faces, skeleton: Skeleton, *, part_ids=None, heat_scale: float = HEAT_SCALE, return_info=False
 ):
-    """(n,B) float64 bone heat weights of every vertex, rows >= 0 summing to 1 (see the module's notes).
+    """(n,B) float32 bone heat weights of every vertex, rows >= 0 summing to 1 (see the module's notes).
 
     Parameters
     ----------
@@ -254,7 +265,8 @@ def bone_heat_weights(
     Vu = means[used] / counts[used, None]
     Fu = _orient(Vu, local[welded], skeleton)
 
-    weights_used = np.zeros((len(used), skeleton.n_bones))
+    n_bones = skeleton.n_bones
+    weights_used = np.zeros((len(used), n_bones), np.float32)
     if len(used):
         import igl
 
@@ -262,25 +274,29 @@ def bone_heat_weights(
         stiffness.data = np.nan_to_num(stiffness.data, nan=0.0, posinf=0.0, neginf=0.0)
         mass = np.nan_to_num(igl.massmatrix(Vu, Fu, igl.MASSMATRIX_TYPE_VORONOI).diagonal(), nan=0.0)
         mass = np.clip(mass, 0.0, None)
-        distance = heat_distances(Vu, _vertex_normals(Vu, Fu), skeleton)
-        nearest, source = _nearest_sources(distance)
+        nearest, ties = _nearest_bones(Vu, _vertex_normals(Vu, Fu), skeleton)
         heat = mass * heat_scale / np.maximum(nearest, _DISTANCE_FLOOR * extent) ** 2
         ridge = 1e-12 * max(float(heat.mean()), 1e-300)  # keeps rows of area-less vertices solvable
-        system = (stiffness + scipy.sparse.diags(heat + ridge)).tocsc()
-        solution = scipy.sparse.linalg.splu(system).solve(heat[:, None] * source)
-        weights_used = cut_small_weights(solution)
+        solve = scipy.sparse.linalg.splu((stiffness + scipy.sparse.diags(heat + ridge)).tocsc()).solve
+        share = heat / ties.sum(axis=1)  # the right-hand side M H p, p shared between tied bones
+        raw = np.empty((len(used), n_bones), np.float32)
+        for start in range(0, n_bones, _BONE_BLOCK):  # (n, B) float64 only a block of bones at a time
+            block = slice(start, start + _BONE_BLOCK)
+            raw[:, block] = np.clip(solve(share[:, None] * ties[:, block]), 0.0, None)
+        weights_used = cut_small_weights(raw).astype(np.float32)
+        del raw
         dead = weights_used.sum(axis=1) <= 0
-        weights_used[dead] = source[dead]
+        weights_used[dead] = ties[dead] / ties[dead].sum(axis=1, keepdims=True)
 
-    weights = np.empty((n, skeleton.n_bones))
+    weights = np.empty((n, n_bones), np.float32)
     rep_local = local[representative]
     in_face = rep_local >= 0
     weights[in_face] = weights_used[rep_local[in_face]]
     loose = np.flatnonzero(~in_face)
     if loose.size:
         # a zero normal scales every distance alike: the nearest bone by the Euclidean distance
-        _, source = _nearest_sources(heat_distances(V[loose], np.zeros((loose.size, 3)), skeleton))
-        weights[loose] = source
+        _, ties = _nearest_bones(V[loose], np.zeros((loose.size, 3)), skeleton)
+        weights[loose] = ties / ties.sum(axis=1, keepdims=True)
     if not return_info:
         return weights
     info = {

@@ -31,9 +31,9 @@ def clean(mesh):
 def test_weights_contract_and_limbs_follow_their_bones(mesh, clean):
     V, _ = mesh
     weights, info = clean
-    assert weights.shape == (len(V), len(BONES)) and weights.dtype == np.float64
+    assert weights.shape == (len(V), len(BONES)) and weights.dtype == np.float32
     assert (weights >= 0).all()
-    np.testing.assert_allclose(weights.sum(axis=1), 1.0, atol=1e-9)
+    np.testing.assert_allclose(weights.sum(axis=1), 1.0, atol=1e-5)
     assert info["weld_fraction"] == WELD_FRACTION and info["loose_vertices"] == 0
     names = list(BONES)
     hand = V[:, 0] > 0.6  # far along the left arm
@@ -51,12 +51,12 @@ def test_a_flipped_soup_gets_the_welded_meshes_weights(mesh, clean):
     V, F = mesh
     soup_V, soup_F = triangle_soup(V, F, flip_fraction=0.5, seed=1)
     weights = bone_heat_weights(soup_V, soup_F, make_skeleton())
-    np.testing.assert_allclose(weights, clean[0][F.ravel()], atol=1e-8)
+    np.testing.assert_allclose(weights, clean[0][F.ravel()], atol=1e-6)
 
 
 def test_an_inside_out_mesh_gets_the_same_weights(mesh, clean):
     V, F = mesh
-    np.testing.assert_allclose(bone_heat_weights(V, F[:, ::-1], make_skeleton()), clean[0], atol=1e-8)
+    np.testing.assert_allclose(bone_heat_weights(V, F[:, ::-1], make_skeleton()), clean[0], atol=1e-6)
 
 
 def test_a_soup_whose_copies_drifted_apart_is_welded_again(mesh, clean):
@@ -76,7 +76,7 @@ def test_the_heat_does_not_depend_on_the_scale(mesh, clean):
     V, F = mesh
     skeleton = make_skeleton()
     big = Skeleton(skeleton.names, skeleton.heads * 100.0, skeleton.tails * 100.0, skeleton.parents)
-    np.testing.assert_allclose(bone_heat_weights(V * 100.0, F, big), clean[0], atol=1e-7)
+    np.testing.assert_allclose(bone_heat_weights(V * 100.0, F, big), clean[0], atol=1e-5)
 
 
 def test_parts_are_never_welded_together():
