@@ -413,3 +413,20 @@ def test_segmentation_goes_on_with_the_other_method_when_one_has_no_checkpoint(t
     # ours has no checkpoint and is dropped; the no-cage net is still measured on every variant
     expected = [("nocage", variant) for variant in sorted(measure.SEG_VARIANTS)]
     assert sorted((r["method"], r["variant"]) for r in rows) == expected
+
+
+def test_targets_judge_l1_on_every_variant_and_raw_f1_at_85():
+    def row(variant, l1, f1):
+        return {
+            "character": "a/x.glb", "variant": variant, "method": "ours", "l1": l1, "f1": f1,
+            "precision": f1, "recall": f1, "lbs_mean": 0.01, "lbs_max": 0.1, "unweighted_fraction": 0.0,
+            "seconds": 1.0, "failed": False, "n_vertices": 10, "n_bones": 2, "n_frames": 1,
+            "hard_surface": False,
+        }
+
+    within = tables.targets_section([row("clean", 0.2, 0.86), row("soup", 0.25, 0.87)], [])
+    assert "| L1 <= 0.25 on clean and every wild variant | clean 0.200; soup 0.250 | met |" in within
+    assert "| F1 >= 85 (raw weights) | clean 86.0; soup 87.0 | met |" in within
+    over = tables.targets_section([row("clean", 0.2, 0.86), row("soup", 0.26, 0.84)], [])
+    assert "| L1 <= 0.25 on clean and every wild variant | clean 0.200; soup 0.260 | **missed** |" in over
+    assert "| F1 >= 85 (raw weights) | clean 86.0; soup 84.0 | **missed** |" in over

@@ -19,6 +19,10 @@ from training.evaluation.measure import (
     has_checkpoint,
 )
 
+# Issue 12's targets: skinning L1 at most this on clean and every wild variant (F1 targets: 85 raw, 90
+# with the add-on's clean-up).
+L1_TARGET = 0.25
+
 
 def report(skin_rows, seg_rows, unavailable, *, skin_checkpoint, seg_checkpoint, nocage_checkpoints) -> str:
     """tables.md: every section below, in the order of docs/RESULTS.md.
@@ -242,18 +246,26 @@ def targets_section(skin_rows, seg_rows):
         f"| ours leaves no vertex unweighted | largest unweighted fraction over {len(ours)} rows: "
         f"{_fmt(worst, 4)} | {verdict(ok)} |"
     )
-    for method, what in (
-        ("ours", "raw weights"),
-        ("ours_addon", "with the add-on's clean-up"),
-        ("ours_addon_rigid", "the add-on's defaults: rigid parts and clean-up"),
+    l1 = {v: summarise(skin_rows, "ours", v)["l1"] for v in VARIANTS}
+    measured = {v: x for v, x in l1.items() if not math.isnan(x)}
+    ok = None if not measured else all(x <= L1_TARGET for x in measured.values())
+    lines.append(
+        f"| L1 <= {L1_TARGET:g} on clean and every wild variant | "
+        + ("; ".join(f"{v} {_fmt(x)}" for v, x in measured.items()) or "-")
+        + f" | {verdict(ok)} |"
+    )
+    for method, what, target in (
+        ("ours", "raw weights", 0.85),
+        ("ours_addon", "with the add-on's clean-up", 0.90),
+        ("ours_addon_rigid", "the add-on's defaults: rigid parts and clean-up", 0.90),
     ):
         f1 = {v: summarise(skin_rows, method, v)["f1"] for v in VARIANTS}
         measured = {v: x for v, x in f1.items() if not math.isnan(x)}
         if method != "ours" and not measured:
             continue
-        ok = None if not measured else all(x >= 0.90 for x in measured.values())
+        ok = None if not measured else all(x >= target for x in measured.values())
         lines.append(
-            f"| F1 >= 90 ({what}) | "
+            f"| F1 >= {100 * target:.0f} ({what}) | "
             + ("; ".join(f"{v} {_fmt(x, percent=True)}" for v, x in measured.items()) or "-")
             + f" | {verdict(ok)} |"
         )
