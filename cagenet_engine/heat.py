@@ -50,12 +50,12 @@ HEAT_SCALE = 4.0
 # Distance default, 1e-4 m, is 5e-5 of a 2 m character).
 WELD_FRACTION = 1e-5
 # When more than this share of the faces shares no vertex after that weld, the mesh is a soup whose
-# copies of a vertex have drifted apart, and they are joined up to SOUP_WELD_FRACTION apart.
+# copies of a vertex have drifted apart, and they are joined up to SOUP_WELD_FRACTION apart. That distance
+# was chosen on the 34 validation characters' jittered soups: L1 0.724 / 0.674 / 0.629 / 0.601 / 0.603 /
+# 0.611 / 0.625 at 0.002 / 0.003 / 0.004 / 0.005 / 0.0075 / 0.01 / 0.015, against 0.597 clean; a larger
+# distance collapses dense meshes (mannequiny's 41K vertices: 0.199 clean, 0.54 at 0.005, 0.78 at 0.01).
 LONE_FACE_SHARE = 0.5
 SOUP_WELD_FRACTION = 5e-3
-# (chosen on the 34 validation characters' jittered soups: L1 0.724 / 0.674 / 0.629 / 0.601 / 0.603 /
-# 0.611 / 0.625 at 0.002 / 0.003 / 0.004 / 0.005 / 0.0075 / 0.01 / 0.015, against 0.597 clean: a larger
-# distance collapses dense meshes, mannequiny's 41K vertices 0.199 clean, 0.54 at 0.005, 0.78 at 0.01)
 # Blender's cut of small weights (WEIGHT_LIMIT_END, WEIGHT_LIMIT_START): dropped below the first, faded in
 # up to the second.
 WEIGHT_CUT = (0.025, 0.05)
