@@ -30,8 +30,9 @@ per vertex and bone.
 
 HEAT_SCALE = 4 was chosen with a first version of this solver (file orientation, no visibility) on the 34
 validation characters: L1 0.619 / 0.611 / 0.624 / 0.645 at 3 / 4 / 6 / 10 (docs/RESULTS.md "Bone heat
-on the mesh"). The cut of small weights is Blender's: below 0.025 a weight is dropped, from 0.025 to 0.05 it
-fades in, then each row is normalised.
+on the mesh"), and rechecked with this one: 0.604 / 0.597 / 0.603 / 0.610 at 3 / 4 / 5 / 6. The cut of
+small weights is Blender's: below 0.025 a weight is dropped, from 0.025 to 0.05 it fades in, then each
+row is normalised.
 """
 
 from __future__ import annotations
