@@ -27,7 +27,9 @@ Models (`kind` in the checkpoint metadata):
   concat(embedding[i], pair_features[i, b]) (PAIR_FEATURE_NAMES) -> one logit: (c, B) logits for any B.
   With head["distance_prior"] (the default; checkpoints without the key have none) the logit is
   head(...) - exp(distance_log_scale) * distance[i, b], one learned scalar initialised to log(1/0.003):
-  a sharp softmax of the volumetric distance that the head corrects.
+  a sharp softmax of the volumetric distance that the head corrects. With head["heat_prior"] the
+  pipeline adds exp(heat_log_scale) * log(heat + HEAT_PRIOR_FLOOR) to the logits once they are mapped to
+  the mesh, heat being the mesh's bone heat weights (`SkinNet.heat_prior_scale`): the net corrects heat.
   The softmax over bones is taken by the pipeline after mapping logits to mesh vertices. Width 128.
 - "skin_fixed": the paper's fixed-skeleton net: trunk(concat(unit-sphere positions (c,3), volumetric
   bone distances (c, B_fixed))) -> (c, B_fixed) logits, for reproduction on one skeleton.
@@ -350,6 +352,14 @@ class SkinNet(_Network):
     """Any-skeleton skinning: (operators, (c,22) vertex features, (c,B,14) pair features) -> (c,B) logits."""
 
     kind = "skin"
+
+    @property
+    def heat_prior_scale(self) -> float | None:
+        """exp(heat_log_scale) of a net with a heat prior (the pipeline adds it times log heat to the
+        mesh logits), None for a net without one."""
+        if not self.architecture["head"].get("heat_prior", False):
+            return None
+        return float(np.exp(self.params["heat_log_scale"][0]))
 
     def __call__(self, operators: CageOperators, vertex_features, pair_features) -> np.ndarray:
         """CageOperators, (c,22), (c,B,14) from `skin_features` -> (c,B) logits in the parameters' dtype.

@@ -59,6 +59,10 @@ DISTANCE_PRIOR_FEATURE = PAIR_FEATURE_NAMES.index("distance")
 # at T = 0.03 (L1 0.73); the head MLP alone never learned slopes of 30 to 300 per unit distance. Starting
 # at the KL-friendly T = 0.03 trained best (docs/TRAINING.md); 0.003 and 0.01 did worse.
 DISTANCE_PRIOR_INITIAL_SCALE = 1.0 / 0.03
+# A skin net with head["heat_prior"] adds exp(heat_log_scale) * log(heat + HEAT_PRIOR_FLOOR) to its mesh
+# logits, heat being `heat.bone_heat_weights` of the mesh: the net learns a correction to bone heat.
+# The floor keeps a bone that heat cut reachable (log 1e-3 = -6.9).
+HEAT_PRIOR_FLOOR = 1e-3
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -114,6 +118,7 @@ def parameter_shapes(kind: str, architecture: dict) -> dict[str, tuple[int, ...]
             raise CheckpointError(f"architecture: kind {kind!r} {needs} a head")
         head_sizes = None if head is None else [int(head["pair_features"]), *map(int, head["hidden"])]
         distance_prior = head is not None and bool(head.get("distance_prior", False))
+        heat_prior = head is not None and bool(head.get("heat_prior", False))
     except (KeyError, TypeError, ValueError) as error:
         raise CheckpointError(
             f"architecture: malformed ({error!r}); expected the form of default_architecture"
@@ -133,6 +138,8 @@ def parameter_shapes(kind: str, architecture: dict) -> dict[str, tuple[int, ...]
         shapes.update(_mlp_shapes("head", [c_out + head_sizes[0]] + head_sizes[1:] + [1]))
     if distance_prior:
         shapes["distance_log_scale"] = (1,)
+    if heat_prior:
+        shapes["heat_log_scale"] = (1,)
     return shapes
 
 

@@ -346,3 +346,23 @@ def test_rigid_parts_is_rigid_part_weights_of_the_raw_weights(mesh, checkpoints,
     assert info["pieces"] == pieces["rigid"].size and info["rigid_pieces"] == pieces["rigid"].sum()
     with pytest.raises(ValueError, match="rigid_parts"):
         skin_weights(V, F, make_skeleton(), checkpoint=checkpoints["skin"], rigid_parts="yes", **NET)
+
+
+def test_a_heat_prior_network_adds_the_log_of_bone_heat_to_its_mesh_logits(mesh, tmp_path):
+    from cagenet_engine import bone_heat_weights
+    from cagenet_engine.specification import HEAT_PRIOR_FLOOR, default_architecture
+
+    architecture = default_architecture("skin")
+    architecture["head"].update(distance_prior=False, heat_prior=True)
+    torch.manual_seed(0)
+    label = {"training": {"untrained": True, "note": "test only: the head's last layer starts at zero"}}
+    model.export_checkpoint(model.SkinNet(architecture, k=32), tmp_path / "heat_skin", label)
+    V, F = mesh
+    weights, info = skin_weights(
+        V, F, make_skeleton(), checkpoint=tmp_path / "heat_skin", return_info=True, **NET
+    )
+    heat = bone_heat_weights(V, F, make_skeleton())
+    # untrained the correction is zero, so the weights are softmax(log(heat + floor)) = heat, floored
+    expected = (heat + HEAT_PRIOR_FLOOR) / (1.0 + len(BONES) * HEAT_PRIOR_FLOOR)
+    np.testing.assert_allclose(weights, expected, atol=1e-5)
+    assert "heat" in info and "cage" in info

@@ -8,6 +8,7 @@ written to a character cache exactly as `training.data.build` writes real ones. 
 """
 
 import json
+import types
 from pathlib import Path
 
 import numpy as np
@@ -1162,3 +1163,35 @@ def test_ship_replaces_the_shipped_checkpoint_only_when_validation_improves_on_t
     third = train.main(["skin", *base, "--work-dir", str(tmp_path / "third"), "--ship"])
     assert third["shipped"] is True
     assert third["shipped_validation"]["l1"] > third["metrics"]["validation"]["l1"]
+
+
+def test_a_heat_prior_run_keeps_heat_rows_starts_at_bone_heat_and_exports_a_matching_net(cache, tmp_path):
+    from cagenet_engine.specification import HEAT_PRIOR_FLOOR
+    from training.tasks import skin
+
+    base = [*data_arguments(cache), "--eps", "0.02", "--posed-variants", "1", "--vertices-per-step", "256"]
+    work = tmp_path / "heat"
+    train.main(["skin", *base, *TINY, "--heat-prior", "--work-dir", str(work), "--epochs", "1"])
+    metadata = json.loads((work / "skin.json").read_text())
+    head = metadata["architecture"]["head"]
+    assert head["heat_prior"] and not head["distance_prior"]
+    assert metadata["metrics"]["numpy_parity"]["max_abs_weight_difference"] < 1e-5
+    heat_files = sorted((cache["pre"] / "samples").glob("skin_*.heat.npy"))
+    assert heat_files  # every skinning sample of the run gained its heat rows beside it
+    with np.load(str(heat_files[0]).replace(".heat.npy", ".npz")) as sample:
+        heat = np.load(heat_files[0])
+        assert heat.shape == sample["weights"].shape
+        np.testing.assert_allclose(heat.sum(axis=1), 1.0, atol=1e-5)
+    # untrained, the net's weights are heat's: the head's last layer is zero and the scale is 1
+    from training.model import TorchOperators
+
+    record = json.loads(str(np.load(str(heat_files[0]).replace(".heat.npy", ".npz"))["record_json"]))
+    record["heat_path"] = str(heat_files[0])
+    samples = dataset.CageSampleDataset(
+        [[record]], seed=0, device=torch.device("cpu"), k=24, cache_dir=cache["pre"],
+        operators_to_torch=lambda ops, device: TorchOperators.from_numpy(ops, device=device),
+    )
+    config = types.SimpleNamespace(heat_prior=True, k=24)
+    untrained = skin.predict(skin.build_model(config), samples[0])
+    expected = (heat + HEAT_PRIOR_FLOOR) / (1.0 + heat.shape[1] * HEAT_PRIOR_FLOOR)
+    np.testing.assert_allclose(untrained, expected, atol=1e-5)

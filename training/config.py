@@ -343,6 +343,9 @@ class SkinConfig(TrainConfig):
         Stored rows used per step (0: all; preset).
     bone_distance_resolution : int
         Voxel grid of the volumetric bone distance (preset).
+    heat_prior : bool
+        The net learns a correction to bone heat (`cagenet_engine.heat`): its head has the heat prior in
+        place of the distance prior, and every sample keeps its rows' heat weights (docs/TRAINING.md).
     """
 
     TASK: ClassVar[str] = "skin"
@@ -381,6 +384,7 @@ class SkinConfig(TrainConfig):
     lp_weight: float | None = None
     vertices_per_step: int | None = None
     bone_distance_resolution: int | None = None
+    heat_prior: bool = False
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
@@ -388,6 +392,11 @@ class SkinConfig(TrainConfig):
         eps = _field_defaults(cls)["eps"]
         parser.add_argument(
             "--eps", type=float, help=f"cage offset, unit-box units (default and paper {eps})"
+        )
+        parser.add_argument(
+            "--heat-prior",
+            action="store_true",
+            help="learn a correction to bone heat: log(heat) joins the logits in place of the distance prior",
         )
 
 

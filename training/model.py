@@ -233,7 +233,10 @@ class SkinNet(nn.Module):
     The head's first layer acts on concat(embedding[i], pair[i, b]); it is evaluated as an embedding
     term per vertex plus a pair term, which is the same function without the (c, B, E) concatenation.
     With the distance prior (architecture head["distance_prior"]) the logit also gets
-    -exp(distance_log_scale) * distance[i, b] (network.py's docstring).
+    -exp(distance_log_scale) * distance[i, b] (network.py's docstring). With the heat prior
+    (head["heat_prior"]) the net corrects bone heat: `with_heat_prior` adds exp(heat_log_scale) *
+    log(heat + HEAT_PRIOR_FLOOR) to the mesh logits, the scale starts at 1 and the head's last layer at
+    zero, so that the untrained net gives heat's weights exactly.
     """
 
     kind = "skin"
@@ -250,6 +253,18 @@ class SkinNet(nn.Module):
         if self.distance_prior:
             initial = float(np.log(DISTANCE_PRIOR_INITIAL_SCALE))
             self.distance_log_scale = nn.Parameter(torch.full((1,), initial))
+        self.heat_prior = bool(head.get("heat_prior", False))
+        if self.heat_prior:
+            self.heat_log_scale = nn.Parameter(torch.zeros(1))
+            nn.init.zeros_(self.head.layers[-1].weight)
+            nn.init.zeros_(self.head.layers[-1].bias)
+
+    def with_heat_prior(self, mesh_logits: torch.Tensor, log_heat: torch.Tensor) -> torch.Tensor:
+        """Mesh logits plus the heat prior (log_heat = log(heat + HEAT_PRIOR_FLOOR) at the same rows);
+        unchanged for a net without one."""
+        if not self.heat_prior:
+            return mesh_logits
+        return mesh_logits + self.heat_log_scale.exp() * log_heat
 
     def input_metadata(self) -> dict:
         return input_metadata(self.kind, k=self.k)

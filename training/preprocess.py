@@ -72,6 +72,11 @@ class PreprocessOptions:
     surface : "cage" or "mesh"
         What the network runs on: the cage (CageNet), or the mesh itself (the no-cage baseline; then
         `eps_values` must hold a single value, which is ignored, and `cage_faces` is unused).
+    heat_prior : bool
+        Skinning only: also keep the bone heat weights of the sample's rows (`cagenet_engine.
+        bone_heat_weights` on the variant's mesh and skeleton) in a ``.heat.npy`` beside the sample, for
+        a net that learns a correction to heat. Not part of the cache key: the other arrays do not
+        depend on it, so samples cached without it gain the file on the next run that asks.
     """
 
     task: str
@@ -84,6 +89,7 @@ class PreprocessOptions:
     bone_distance_resolution: int = 64
     seed: int = 0
     surface: str = "cage"
+    heat_prior: bool = False
 
     def __post_init__(self):
         if self.task not in ("skin", "seg"):
@@ -100,6 +106,8 @@ class PreprocessOptions:
             )
         if self.max_rows < 16 or self.posed_variants < 0 or self.k < 1:
             raise ValueError("max_rows must be >= 16, posed_variants >= 0 and k >= 1")
+        if self.heat_prior and (self.task != "skin" or self.surface != "cage"):
+            raise ValueError("heat_prior is for skinning samples on a cage")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -312,7 +320,12 @@ def preprocess_character(character_path: Path, options: PreprocessOptions, cache
             mvc_path = None if on_mesh else sample_path.with_suffix(".mvc.npy")
             if sample_path.is_file() and (on_mesh or mvc_path.is_file()):
                 with np.load(sample_path, allow_pickle=False) as archive:
-                    records.append(json.loads(str(archive["record_json"])))
+                    record = json.loads(str(archive["record_json"]))
+                    if options.heat_prior:
+                        record["heat_path"] = _ensure_heat(
+                            sample_path, variant, character, bones, archive["rows"]
+                        )
+                records.append(record)
                 continue
             started = time.perf_counter()
             stage = _StageClock()
@@ -397,6 +410,8 @@ def preprocess_character(character_path: Path, options: PreprocessOptions, cache
                 os.replace(mvc_path.with_name(mvc_path.name + ".partial.npy"), mvc_path)
             np.savez(sample_path.with_name(sample_path.name + ".partial.npz"), **arrays)
             os.replace(sample_path.with_name(sample_path.name + ".partial.npz"), sample_path)
+            if options.heat_prior:
+                record = {**record, "heat_path": _ensure_heat(sample_path, variant, character, bones, rows)}
             records.append(record)
     return records
 
@@ -429,10 +444,12 @@ def character_name(character_path: Path) -> str:
 
 def _key_options(options: PreprocessOptions) -> dict:
     """The options as they enter a sample's cache key (`surface` only when it is not the default, so
-    the keys of cage samples stay those of the caches built before the option existed)."""
+    the keys of cage samples stay those of the caches built before the option existed; `heat_prior`
+    never, as it adds a file beside the sample and changes nothing in it)."""
     fields = dataclasses.asdict(options)
     if fields["surface"] == "cage":
         del fields["surface"]
+    del fields["heat_prior"]
     return fields
 
 
@@ -443,6 +460,26 @@ def _feature_spec() -> list:
 
     names = specification.VERTEX_FEATURE_NAMES, specification.PAIR_FEATURE_NAMES
     return [list(names[0]), list(names[1]), HKS_TIMES.tolist()]
+
+
+def heat_path_of(sample_path: Path) -> Path:
+    """Where a skinning sample's bone heat rows are kept (`PreprocessOptions.heat_prior`)."""
+    return Path(sample_path).with_suffix(".heat.npy")
+
+
+def _ensure_heat(sample_path: Path, variant: MeshVariant, character, bones, rows) -> str:
+    """The path of the sample's (r, B) float32 bone heat rows, computed and written when missing."""
+    from cagenet_engine import bone_heat_weights
+
+    path = heat_path_of(sample_path)
+    if not path.is_file():
+        mesh = variant.mesh
+        skeleton = _skeleton(character, bones, variant.heads[bones], variant.tails[bones])
+        heat = bone_heat_weights(mesh.vertices, mesh.faces, skeleton, part_ids=mesh.part_ids)
+        partial = path.with_name(path.name + ".partial.npy")
+        np.save(partial, np.ascontiguousarray(heat[np.asarray(rows)], dtype=np.float32))
+        os.replace(partial, path)
+    return str(path)
 
 
 def _skeleton(character, bones, heads, tails):

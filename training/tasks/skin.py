@@ -26,12 +26,14 @@ BEST_KEY = "l1"
 
 
 def preprocess_options(config: SkinConfig):
-    """(training, validation) `training.preprocess.PreprocessOptions`: one cage offset, `eps`."""
+    """(training, validation) `training.preprocess.PreprocessOptions`: one cage offset, `eps`; with
+    `heat_prior`, every sample keeps its bone heat rows."""
     return dataset.preprocess_options(
         config,
         train_eps=(config.eps,),
         validation_eps=(config.eps,),
         bone_distance_resolution=config.bone_distance_resolution,
+        heat_prior=config.heat_prior,
     )
 
 
@@ -41,10 +43,25 @@ def training_groups(records: list[dict]) -> list[list[dict]]:
 
 
 def build_model(config: SkinConfig):
-    """A freshly initialised SkinNet (the engine's default architecture) for `config.k` eigenpairs."""
+    """A freshly initialised SkinNet for `config.k` eigenpairs: the engine's default architecture, or
+    with `heat_prior` the same with the heat prior in place of the distance prior."""
+    from cagenet_engine.specification import default_architecture
     from training.model import SkinNet
 
-    return SkinNet(k=config.k)
+    architecture = default_architecture("skin")
+    if config.heat_prior:
+        architecture["head"].update(distance_prior=False, heat_prior=True)
+    return SkinNet(architecture, k=config.k)
+
+
+def _mesh_logits(model, sample, take, cage_logits):
+    """The net's logits at the sample's rows `take`, with its heat prior when it has one."""
+    logits = mesh_logits(sample, take, cage_logits)
+    net = getattr(model, "module", model)  # DistributedDataParallel wraps the net
+    if not net.heat_prior:
+        return logits
+    index = torch.as_tensor(take, device=logits.device)
+    return net.with_heat_prior(logits, sample["tensors"]["log_heat"][index])
 
 
 def step_loss_factory(config: SkinConfig, device: torch.device):
@@ -62,7 +79,7 @@ def step_loss_factory(config: SkinConfig, device: torch.device):
         step_mirror = np.where(partner >= 0, position[np.maximum(partner, 0)], -1)
         cage_logits = model(sample["operators"], tensors["vertex_features"], tensors["pair_features"])
         return skinning_loss(
-            mesh_logits(sample, take, cage_logits),
+            _mesh_logits(model, sample, take, cage_logits),
             tensors["weights"][torch.as_tensor(take, device=device)],
             torch.as_tensor(step_mirror, device=device),
             tensors["bone_mirror"],
@@ -78,7 +95,7 @@ def predict(model, sample) -> np.ndarray:
     model.eval()
     tensors = sample["tensors"]
     logits = model(sample["operators"], tensors["vertex_features"], tensors["pair_features"])
-    vertex_logits = mesh_logits(sample, np.arange(len(sample["arrays"]["rows"])), logits)
+    vertex_logits = _mesh_logits(model, sample, np.arange(len(sample["arrays"]["rows"])), logits)
     return torch.softmax(vertex_logits.double(), dim=1).cpu().numpy()
 
 
@@ -99,6 +116,7 @@ def parity(model, checkpoint_path: Path, val_set: CageSampleDataset) -> dict:
     """Max |torch - numpy| of the cage logits and mapped weights on the first validation mesh."""
     from cagenet_engine.network import SkinNet as NumpySkinNet
     from cagenet_engine.pipeline import softmax_rows
+    from cagenet_engine.specification import HEAT_PRIOR_FLOOR
 
     sample = val_set[0]
     model.eval()
@@ -111,8 +129,12 @@ def parity(model, checkpoint_path: Path, val_set: CageSampleDataset) -> dict:
     numpy_logits = numpy_net(
         sample["cage_operators"], sample["arrays"]["vertex_features"], sample["arrays"]["pair_features"]
     )
-    torch_weights = softmax_rows(mesh_logits_numpy(sample, torch_logits.cpu().numpy()))
-    numpy_weights = softmax_rows(mesh_logits_numpy(sample, numpy_logits))
+    prior = 0.0
+    if numpy_net.heat_prior_scale is not None:  # the pipeline's heat term, on the sample's rows
+        heat = sample["arrays"]["heat"].astype(np.float64)
+        prior = numpy_net.heat_prior_scale * np.log(heat + HEAT_PRIOR_FLOOR)
+    torch_weights = softmax_rows(mesh_logits_numpy(sample, torch_logits.cpu().numpy()) + prior)
+    numpy_weights = softmax_rows(mesh_logits_numpy(sample, numpy_logits) + prior)
     return {
         "character": sample["record"]["character"],
         "max_abs_logit_difference": float(np.abs(torch_logits.cpu().numpy() - numpy_logits).max()),
