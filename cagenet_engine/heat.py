@@ -95,6 +95,62 @@ def _lone_face_share(F: np.ndarray, n: int) -> float:
     return float(np.mean((uses[F] == 1).all(axis=1)))
 
 
+def _join_keeping_faces(joins, n, faces, face_start, vertex_faces):
+    """Union-find over the vertex pairs `joins`, in order, refusing a join that would put two corners of
+    one face into one set; (n,) int64 root of every vertex. Smaller sets join larger ones and only the
+    smaller one's vertices are checked, so the work is O(n log n) checks (compiled with numba when it is
+    installed; the same code runs as Python without it)."""
+    parent = np.arange(n)
+    size = np.ones(n, np.int64)
+    head = np.arange(n)
+    tail = np.arange(n)
+    following = np.full(n, -1, np.int64)  # the members of a set, as a linked list from its head
+    for j in range(joins.shape[0]):
+        ra, rb = joins[j, 0], joins[j, 1]
+        while parent[ra] != ra:
+            parent[ra] = parent[parent[ra]]
+            ra = parent[ra]
+        while parent[rb] != rb:
+            parent[rb] = parent[parent[rb]]
+            rb = parent[rb]
+        if ra == rb:
+            continue
+        small, large = (ra, rb) if size[ra] < size[rb] else (rb, ra)
+        allowed = True
+        v = head[small]
+        while v != -1 and allowed:
+            for k in range(face_start[v], face_start[v + 1]):
+                face = vertex_faces[k]
+                for corner in range(3):
+                    u = faces[face, corner]
+                    if u == v:
+                        continue
+                    while parent[u] != u:
+                        u = parent[u]
+                    if u == large:
+                        allowed = False
+            v = following[v]
+        if allowed:
+            parent[small] = large
+            size[large] += size[small]
+            following[tail[large]] = head[small]
+            tail[large] = tail[small]
+    for i in range(n):
+        r = i
+        while parent[r] != r:
+            r = parent[r]
+        parent[i] = r
+    return parent
+
+
+try:
+    import numba
+
+    _join_keeping_faces = numba.njit(cache=True)(_join_keeping_faces)
+except ImportError:  # a Blender without numba: the same loop in Python, slower on large soups
+    pass
+
+
 def _weld_keeping_faces(V: np.ndarray, F: np.ndarray, radius: float, part_ids) -> np.ndarray:
     """(n,) int64 representative of every vertex of a soup whose copies of a vertex have drifted apart.
 
@@ -105,29 +161,13 @@ def _weld_keeping_faces(V: np.ndarray, F: np.ndarray, radius: float, part_ids) -
     if part_ids is not None and len(pairs):
         pairs = pairs[part_ids[pairs[:, 0]] == part_ids[pairs[:, 1]]]
     order = np.argsort(np.linalg.norm(V[pairs[:, 0]] - V[pairs[:, 1]], axis=1), kind="stable")
-    joins = pairs[order]
-    parent = list(range(n))
-    faces_of = [set() for _ in range(n)]
-    for face, corners in enumerate(F.tolist()):
-        for vertex in corners:
-            faces_of[vertex].add(face)
-
-    def root(i):
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
-    for a, b in joins.tolist():
-        ra, rb = root(a), root(b)
-        if ra == rb:
-            continue
-        small, large = (ra, rb) if len(faces_of[ra]) < len(faces_of[rb]) else (rb, ra)
-        if faces_of[small].isdisjoint(faces_of[large]):
-            parent[small] = large
-            faces_of[large] |= faces_of[small]
-            faces_of[small] = set()
-    roots = np.fromiter((root(i) for i in range(n)), np.int64, count=n)
+    joins = np.ascontiguousarray(pairs[order], dtype=np.int64).reshape(-1, 2)
+    corners = F.reshape(-1)
+    by_vertex = np.argsort(corners, kind="stable")
+    face_start = np.zeros(n + 1, np.int64)
+    np.cumsum(np.bincount(corners, minlength=n), out=face_start[1:])
+    vertex_faces = (by_vertex // 3).astype(np.int64)
+    roots = _join_keeping_faces(joins, n, np.ascontiguousarray(F, np.int64), face_start, vertex_faces)
     first = np.full(n, n, np.int64)
     np.minimum.at(first, roots, np.arange(n))
     return first[roots]
