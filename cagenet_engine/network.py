@@ -28,8 +28,9 @@ Models (`kind` in the checkpoint metadata):
   With head["distance_prior"] (the default; checkpoints without the key have none) the logit is
   head(...) - exp(distance_log_scale) * distance[i, b], one learned scalar initialised to log(1/0.003):
   a sharp softmax of the volumetric distance that the head corrects. With head["heat_prior"] the
-  pipeline adds exp(heat_log_scale) * log(heat + HEAT_PRIOR_FLOOR) to the logits once they are mapped to
-  the mesh, heat being the mesh's bone heat weights (`SkinNet.heat_prior_scale`): the net corrects heat.
+  pipeline adds exp(heat_log_scale) * log(heat + head["heat_floor"]) to the logits once they are mapped
+  to the mesh, heat being the mesh's bone heat weights (`SkinNet.heat_prior_scale`, `heat_prior_floor`):
+  the net corrects heat.
   The softmax over bones is taken by the pipeline after mapping logits to mesh vertices. Width 128.
 - "skin_fixed": the paper's fixed-skeleton net: trunk(concat(unit-sphere positions (c,3), volumetric
   bone distances (c, B_fixed))) -> (c, B_fixed) logits, for reproduction on one skeleton.
@@ -47,6 +48,7 @@ from .operators import HKS_TIMES, CageOperators, heat_kernel_signature, perpendi
 from .skeleton import Skeleton
 from .specification import (
     DISTANCE_PRIOR_FEATURE,
+    HEAT_PRIOR_FLOOR,
     MIN_DIFFUSION_TIME,
     CheckpointError,
     seg_input_names,
@@ -360,6 +362,11 @@ class SkinNet(_Network):
         if not self.architecture["head"].get("heat_prior", False):
             return None
         return float(np.exp(self.params["heat_log_scale"][0]))
+
+    @property
+    def heat_prior_floor(self) -> float:
+        """The floor added to heat's weights before their log (head["heat_floor"], else HEAT_PRIOR_FLOOR)."""
+        return float(self.architecture["head"].get("heat_floor", HEAT_PRIOR_FLOOR))
 
     def __call__(self, operators: CageOperators, vertex_features, pair_features) -> np.ndarray:
         """CageOperators, (c,22), (c,B,14) from `skin_features` -> (c,B) logits in the parameters' dtype.

@@ -43,7 +43,7 @@ from .network import (
 from .operators import CageOperators
 from .rigid import rigid_part_weights
 from .skeleton import Skeleton
-from .specification import HEAT_PRIOR_FLOOR, SEGMENT_LABELS
+from .specification import SEGMENT_LABELS
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
 DEFAULT_SKIN_CHECKPOINT = CHECKPOINT_DIR / "skin"
@@ -554,7 +554,7 @@ def _network_weights(
     scale = network.heat_prior_scale if isinstance(network, SkinNet) else None
     if scale is not None:  # the net corrects bone heat: its logits add to the log of heat's weights
         heat, info["heat"] = bone_heat_weights(V_unit, F, unit_skeleton, part_ids=ids, return_info=True)
-        mesh_logits += scale * np.log(heat.astype(np.float64) + HEAT_PRIOR_FLOOR)
+        mesh_logits += scale * np.log(heat.astype(np.float64) + network.heat_prior_floor)
     return softmax_rows(mesh_logits), info
 
 

@@ -59,9 +59,9 @@ DISTANCE_PRIOR_FEATURE = PAIR_FEATURE_NAMES.index("distance")
 # at T = 0.03 (L1 0.73); the head MLP alone never learned slopes of 30 to 300 per unit distance. Starting
 # at the KL-friendly T = 0.03 trained best (docs/TRAINING.md); 0.003 and 0.01 did worse.
 DISTANCE_PRIOR_INITIAL_SCALE = 1.0 / 0.03
-# A skin net with head["heat_prior"] adds exp(heat_log_scale) * log(heat + HEAT_PRIOR_FLOOR) to its mesh
-# logits, heat being `heat.bone_heat_weights` of the mesh: the net learns a correction to bone heat.
-# The floor keeps a bone that heat cut reachable (log 1e-3 = -6.9).
+# A skin net with head["heat_prior"] adds exp(heat_log_scale) * log(heat + floor) to its mesh logits, heat
+# being `heat.bone_heat_weights` of the mesh: the net learns a correction to bone heat. The floor,
+# head["heat_floor"] (default HEAT_PRIOR_FLOOR), keeps a bone that heat cut reachable (log 1e-3 = -6.9).
 HEAT_PRIOR_FLOOR = 1e-3
 
 

@@ -1191,7 +1191,7 @@ def test_a_heat_prior_run_keeps_heat_rows_starts_at_bone_heat_and_exports_a_matc
         [[record]], seed=0, device=torch.device("cpu"), k=24, cache_dir=cache["pre"],
         operators_to_torch=lambda ops, device: TorchOperators.from_numpy(ops, device=device),
     )
-    config = types.SimpleNamespace(heat_prior=True, k=24)
+    config = types.SimpleNamespace(heat_prior=True, heat_floor=HEAT_PRIOR_FLOOR, k=24)
     untrained = skin.predict(skin.build_model(config), samples[0])
     expected = (heat + HEAT_PRIOR_FLOOR) / (1.0 + heat.shape[1] * HEAT_PRIOR_FLOOR)
     np.testing.assert_allclose(untrained, expected, atol=1e-5)

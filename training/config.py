@@ -346,6 +346,8 @@ class SkinConfig(TrainConfig):
     heat_prior : bool
         The net learns a correction to bone heat (`cagenet_engine.heat`): its head has the heat prior in
         place of the distance prior, and every sample keeps its rows' heat weights (docs/TRAINING.md).
+    heat_floor : float
+        With `heat_prior`, the floor added to heat's weights before their log.
     """
 
     TASK: ClassVar[str] = "skin"
@@ -385,6 +387,7 @@ class SkinConfig(TrainConfig):
     vertices_per_step: int | None = None
     bone_distance_resolution: int | None = None
     heat_prior: bool = False
+    heat_floor: float = 1e-3
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
@@ -397,6 +400,12 @@ class SkinConfig(TrainConfig):
             "--heat-prior",
             action="store_true",
             help="learn a correction to bone heat: log(heat) joins the logits in place of the distance prior",
+        )
+        parser.add_argument(
+            "--heat-floor",
+            type=float,
+            help="with --heat-prior, added to heat's weights before their log "
+            f"(default {_field_defaults(cls)['heat_floor']})",
         )
 
 

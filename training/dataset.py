@@ -21,7 +21,6 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import Dataset
 
-from cagenet_engine import specification
 from training.config import TrainConfig
 from training.device import DistributedContext
 
@@ -136,8 +135,6 @@ class CageSampleDataset(Dataset):
             arrays = {name: archive[name] for name in archive.files if name != "record_json"}
         if record.get("heat_path"):  # the rows' bone heat weights (PreprocessOptions.heat_prior)
             arrays["heat"] = np.load(record["heat_path"])
-            floor = specification.HEAT_PRIOR_FLOOR
-            arrays["log_heat"] = np.log(arrays["heat"].astype(np.float64) + floor).astype(np.float32)
         operators = CageOperators.compute(
             arrays["cage_vertices"],
             arrays["cage_faces"],

@@ -53,6 +53,7 @@ from cagenet_engine.operators import CageOperators
 from cagenet_engine.specification import (
     DISTANCE_PRIOR_FEATURE,
     DISTANCE_PRIOR_INITIAL_SCALE,
+    HEAT_PRIOR_FLOOR,
     MIN_DIFFUSION_TIME,
     default_architecture,
     input_metadata,
@@ -235,8 +236,8 @@ class SkinNet(nn.Module):
     With the distance prior (architecture head["distance_prior"]) the logit also gets
     -exp(distance_log_scale) * distance[i, b] (network.py's docstring). With the heat prior
     (head["heat_prior"]) the net corrects bone heat: `with_heat_prior` adds exp(heat_log_scale) *
-    log(heat + HEAT_PRIOR_FLOOR) to the mesh logits, the scale starts at 1 and the head's last layer at
-    zero, so that the untrained net gives heat's weights exactly.
+    log(heat + floor) to the mesh logits (floor: head["heat_floor"], default HEAT_PRIOR_FLOOR), the scale
+    starts at 1 and the head's last layer at zero, so that the untrained net gives heat's weights.
     """
 
     kind = "skin"
@@ -254,17 +255,18 @@ class SkinNet(nn.Module):
             initial = float(np.log(DISTANCE_PRIOR_INITIAL_SCALE))
             self.distance_log_scale = nn.Parameter(torch.full((1,), initial))
         self.heat_prior = bool(head.get("heat_prior", False))
+        self.heat_floor = float(head.get("heat_floor", HEAT_PRIOR_FLOOR))
         if self.heat_prior:
             self.heat_log_scale = nn.Parameter(torch.zeros(1))
             nn.init.zeros_(self.head.layers[-1].weight)
             nn.init.zeros_(self.head.layers[-1].bias)
 
-    def with_heat_prior(self, mesh_logits: torch.Tensor, log_heat: torch.Tensor) -> torch.Tensor:
-        """Mesh logits plus the heat prior (log_heat = log(heat + HEAT_PRIOR_FLOOR) at the same rows);
-        unchanged for a net without one."""
+    def with_heat_prior(self, mesh_logits: torch.Tensor, heat: torch.Tensor) -> torch.Tensor:
+        """Mesh logits plus the heat prior (heat: bone heat weights at the same rows); unchanged for a
+        net without one."""
         if not self.heat_prior:
             return mesh_logits
-        return mesh_logits + self.heat_log_scale.exp() * log_heat
+        return mesh_logits + self.heat_log_scale.exp() * torch.log(heat + self.heat_floor)
 
     def input_metadata(self) -> dict:
         return input_metadata(self.kind, k=self.k)

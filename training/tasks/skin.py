@@ -50,7 +50,7 @@ def build_model(config: SkinConfig):
 
     architecture = default_architecture("skin")
     if config.heat_prior:
-        architecture["head"].update(distance_prior=False, heat_prior=True)
+        architecture["head"].update(distance_prior=False, heat_prior=True, heat_floor=config.heat_floor)
     return SkinNet(architecture, k=config.k)
 
 
@@ -61,7 +61,7 @@ def _mesh_logits(model, sample, take, cage_logits):
     if not net.heat_prior:
         return logits
     index = torch.as_tensor(take, device=logits.device)
-    return net.with_heat_prior(logits, sample["tensors"]["log_heat"][index])
+    return net.with_heat_prior(logits, sample["tensors"]["heat"][index])
 
 
 def step_loss_factory(config: SkinConfig, device: torch.device):
@@ -116,7 +116,6 @@ def parity(model, checkpoint_path: Path, val_set: CageSampleDataset) -> dict:
     """Max |torch - numpy| of the cage logits and mapped weights on the first validation mesh."""
     from cagenet_engine.network import SkinNet as NumpySkinNet
     from cagenet_engine.pipeline import softmax_rows
-    from cagenet_engine.specification import HEAT_PRIOR_FLOOR
 
     sample = val_set[0]
     model.eval()
@@ -132,7 +131,7 @@ def parity(model, checkpoint_path: Path, val_set: CageSampleDataset) -> dict:
     prior = 0.0
     if numpy_net.heat_prior_scale is not None:  # the pipeline's heat term, on the sample's rows
         heat = sample["arrays"]["heat"].astype(np.float64)
-        prior = numpy_net.heat_prior_scale * np.log(heat + HEAT_PRIOR_FLOOR)
+        prior = numpy_net.heat_prior_scale * np.log(heat + numpy_net.heat_prior_floor)
     torch_weights = softmax_rows(mesh_logits_numpy(sample, torch_logits.cpu().numpy()) + prior)
     numpy_weights = softmax_rows(mesh_logits_numpy(sample, numpy_logits) + prior)
     return {
