@@ -150,6 +150,24 @@ def test_locked_groups_and_other_groups_are_left_untouched(checkpoints):
     np.testing.assert_allclose(scene_io.read_group_weights(head, ["cloth_pin"])[:3, 0], 0.7, atol=1e-6)
 
 
+def test_a_group_locked_below_one_where_all_the_weight_goes_is_filled_by_the_other_bones(checkpoints):
+    armature, meshes = rigs.make_character()
+    head = bpy.data.objects["Head"]
+    n = len(head.data.vertices)
+    # bone heat and Rigid Parts put the whole Head on "head": locked at 0.25 there, the other 0.75 must
+    # come from a run without "head" (the neck and spine), not be left missing
+    locked = head.vertex_groups.new(name="head")
+    locked.add(list(range(n)), 0.25, "REPLACE")
+    locked.lock_weight = True
+    rigs.select([*meshes, armature], armature)
+    assert bpy.ops.object.cagenet_skin() == {"FINISHED"}
+    weights, _ = bone_weights(head)
+    np.testing.assert_allclose(weights[:, rigs.DEFORM_BONES.index("head")], 0.25, atol=1e-6)
+    np.testing.assert_allclose(weights.sum(axis=1), 1.0, atol=1e-5)
+    body, _ = bone_weights(bpy.data.objects["Body"])
+    np.testing.assert_allclose(body.sum(axis=1), 1.0, atol=1e-5)  # no lock there: weights as without one
+
+
 def test_add_mode_adds_onto_existing_weights_then_normalises(checkpoints):
     armature, meshes = rigs.make_character()
     body = bpy.data.objects["Body"]

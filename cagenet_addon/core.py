@@ -364,26 +364,36 @@ def _check_unchanged(merged, what, armature=None):
             )
 
 
-def object_weights_to_write(obj, names, weights, settings):
-    """The vertex groups to write on one object and their weights, honouring locks, mode and normalise.
-
-    Parameters
-    ----------
-    names : list of B str, bone names
-    weights : (n, B) float32, the engine's weights for this object's vertices
-
-    Returns
-    -------
-    names_to_write : list of str
-    weights_to_write : (n, len(names_to_write)) float32
-    """
-    locked = np.array(
+def locked_bones(obj, names, settings):
+    """(B,) bool: the bones whose vertex group on `obj` is locked and kept (Keep Locked Groups)."""
+    return np.array(
         [
             settings.keep_locked and (g := obj.vertex_groups.get(name)) is not None and g.lock_weight
             for name in names
         ],
         dtype=bool,
     )
+
+
+def object_weights_to_write(obj, names, weights, settings, fill=None):
+    """The vertex groups to write on one object and their weights, honouring locks, mode and normalise.
+
+    Parameters
+    ----------
+    names : list of B str, bone names
+    weights : (n, B) float32, the engine's weights for this object's vertices
+    fill : (n, B) float32, optional
+        The engine's weights with the locked bones left out of the skeleton. With Normalise, a vertex
+        whose weights are all on locked bones takes these for what its locked groups leave free (a
+        head locked at 0.25 on "head" gets the other 0.75 from the neck), instead of keeping a sum
+        below 1.
+
+    Returns
+    -------
+    names_to_write : list of str
+    weights_to_write : (n, len(names_to_write)) float32
+    """
+    locked = locked_bones(obj, names, settings)
     new = np.array(weights, dtype=np.float32)
     if settings.write_mode == "ADD" or locked.any():
         existing = scene_io.read_group_weights(obj, names)
@@ -392,6 +402,11 @@ def object_weights_to_write(obj, names, weights, settings):
         if settings.normalise:
             free = np.clip(1.0 - existing[:, locked].sum(axis=1), 0.0, 1.0)
             total = new[:, ~locked].sum(axis=1)
+            if fill is not None:
+                empty = np.flatnonzero((total <= 0) & (free > 0))
+                unlocked = np.flatnonzero(~locked)
+                new[np.ix_(empty, unlocked)] = np.asarray(fill, np.float32)[np.ix_(empty, unlocked)]
+                total = new[:, ~locked].sum(axis=1)
             scale = np.divide(free, total, out=np.zeros_like(total), where=total > 0)
             new[:, ~locked] *= scale[:, None]
     keep = np.flatnonzero(~locked)
@@ -434,9 +449,12 @@ class SkinRun:
         with rest_position([armature, *posing_armatures(meshes)]):
             self.merged = scene_io.merge_objects(meshes)
             self.names, self.heads, self.tails, self.parents = scene_io.armature_skeleton(armature, bones)
+        # what the worker thread needs to fill what locked groups leave (bpy is read here, on the main thread)
+        self.locked = [locked_bones(obj, self.names, settings) for obj in self.merged.objects]
         self.clock("loading engine", 0.0)
         load_engine()
         self.weights = None
+        self.fill = None
 
     def compute(self, progress=None):
         """Run the engine on the arrays read (pure numpy: safe on a worker thread, touches no bpy data).
@@ -450,6 +468,7 @@ class SkinRun:
         self.clock.forward = progress
         self.clock("checking bones", 0.0)
         settings, merged = self.settings, self.merged
+        self.fill = None
         skeleton = cagenet_engine.Skeleton(self.names, self.heads, self.tails, self.parents)
         # Refuses an armature that is not in the mesh's frame; a few bones outside the mesh are dropped.
         outside = cagenet_engine.bones_outside_mesh(merged.vertices, skeleton)
@@ -466,6 +485,34 @@ class SkinRun:
                 self.tails[keep],
                 without_bones(self.parents, keep),
             )
+        weights, info = self._engine_weights(skeleton, keep)
+        self.weights = weights
+        self.report.n_bones = skeleton.n_bones
+        self.report.method = info["method"]
+        # Vertices whose weights all went to locked bones take, for what the locks leave, the weights
+        # of a second run without those bones (`object_weights_to_write`'s fill).
+        locked = np.logical_or.reduce(self.locked) if self.locked else np.zeros(len(self.names), bool)
+        if settings.normalise and (locked & keep).any() and (~locked & keep).any():
+            stuck = np.concatenate(
+                [weights[a:b][:, ~lock].sum(axis=1) <= 0 for lock, (a, b) in
+                 zip(self.locked, merged.vertex_ranges, strict=True)]
+            )
+            if stuck.any():
+                rest = keep & ~locked
+                unlocked = cagenet_engine.Skeleton(
+                    [n for n, k in zip(self.names, rest, strict=True) if k],
+                    self.heads[rest],
+                    self.tails[rest],
+                    without_bones(self.parents, rest),
+                )
+                self.fill, _ = self._engine_weights(unlocked, rest)
+
+    def _engine_weights(self, skeleton, columns):
+        """skin_weights of the merged mesh with the run's settings: ((n, len(names)) float32 weights, the
+        bones `columns` filled and the others zero, info)."""
+        import cagenet_engine
+
+        settings, merged = self.settings, self.merged
         with engine_warnings(self.report):
             weights, info = cagenet_engine.skin_weights(
                 merged.vertices,
@@ -488,10 +535,9 @@ class SkinRun:
                 f"the engine returned weights of shape {weights.shape} (expected "
                 f"{(len(merged.vertices), skeleton.n_bones)}) or non-finite values; nothing was written"
             )
-        self.weights = np.zeros((len(merged.vertices), len(self.names)), dtype=np.float32)
-        self.weights[:, keep] = weights
-        self.report.n_bones = skeleton.n_bones
-        self.report.method = info["method"]
+        full = np.zeros((len(merged.vertices), len(self.names)), dtype=np.float32)
+        full[:, columns] = weights
+        return full, info
 
     def write(self, progress=None):
         """Write vertex groups, Armature modifier and parent on every mesh (main thread), in the rest pose.
@@ -508,7 +554,13 @@ class SkinRun:
         self.clock("writing vertex groups", 0.0)
         with rest_position([armature, *posing_armatures(merged.objects)]):
             plans = [
-                (obj, *object_weights_to_write(obj, names, self.weights[a:b], self.settings))
+                (
+                    obj,
+                    *object_weights_to_write(
+                        obj, names, self.weights[a:b], self.settings,
+                        fill=None if self.fill is None else self.fill[a:b],
+                    ),
+                )
                 for obj, (a, b) in zip(merged.objects, merged.vertex_ranges, strict=True)
             ]
             for obj, group_names, group_weights in plans:

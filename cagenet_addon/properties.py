@@ -159,7 +159,9 @@ class CAGENET_PG_settings(bpy.types.PropertyGroup):
     )
     keep_locked: BoolProperty(
         name="Keep Locked Groups",
-        description="Leave vertex groups whose weights are locked (lock icon) exactly as they are",
+        description="Leave vertex groups whose weights are locked (lock icon) exactly as they are; with "
+        "Normalise the other bones fill what they leave, also where Skin would have put everything on "
+        "a locked bone",
         default=SkinSettings.keep_locked,
     )
     write_mode: EnumProperty(
