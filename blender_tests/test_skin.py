@@ -132,14 +132,19 @@ def test_with_nothing_selected_but_the_armature_it_skins_the_meshes_it_parents(s
     assert all(len(obj.vertex_groups) == len(rigs.DEFORM_BONES) for obj in meshes)
 
 
-def test_locked_groups_and_other_groups_are_left_untouched(checkpoints):
+def _character_with_the_head_locked_on(bone):
+    """rigs.make_character() with a vertex group `bone` on every vertex of the Head at 0.25, locked."""
     armature, meshes = rigs.make_character()
     head = bpy.data.objects["Head"]
-    n = len(head.data.vertices)
-    # a group the head's own weights do not need: bone heat (and Rigid Parts) put the whole Head on "head"
-    locked = head.vertex_groups.new(name="spine")
-    locked.add(list(range(n)), 0.25, "REPLACE")
+    locked = head.vertex_groups.new(name=bone)
+    locked.add(list(range(len(head.data.vertices))), 0.25, "REPLACE")
     locked.lock_weight = True
+    return armature, meshes, head
+
+
+def test_locked_groups_and_other_groups_are_left_untouched(checkpoints):
+    # a group the head's own weights do not need: bone heat (and Rigid Parts) put the whole Head on "head"
+    armature, meshes, head = _character_with_the_head_locked_on("spine")
     custom = head.vertex_groups.new(name="cloth_pin")
     custom.add([0, 1, 2], 0.7, "REPLACE")
     rigs.select([*meshes, armature], armature)
@@ -151,14 +156,9 @@ def test_locked_groups_and_other_groups_are_left_untouched(checkpoints):
 
 
 def test_a_group_locked_below_one_where_all_the_weight_goes_is_filled_by_the_other_bones(checkpoints):
-    armature, meshes = rigs.make_character()
-    head = bpy.data.objects["Head"]
-    n = len(head.data.vertices)
     # bone heat and Rigid Parts put the whole Head on "head": locked at 0.25 there, the other 0.75 must
     # come from a run without "head" (the neck and spine), not be left missing
-    locked = head.vertex_groups.new(name="head")
-    locked.add(list(range(n)), 0.25, "REPLACE")
-    locked.lock_weight = True
+    armature, meshes, head = _character_with_the_head_locked_on("head")
     rigs.select([*meshes, armature], armature)
     assert bpy.ops.object.cagenet_skin() == {"FINISHED"}
     weights, _ = bone_weights(head)
