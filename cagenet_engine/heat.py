@@ -21,12 +21,12 @@ vertices unweighted. Here:
 - the distance is Blender's: the Euclidean distance to the bone divided by (1 + cos) / 2 of the angle
   between the vertex normal and the direction from the bone, which keeps a bone from reaching through
   to the far side of a thin part;
+- a vertex whose own piece stands between it and its nearest bone gets no heat source, as in Blender,
+  whose bone heat casts that ray against the whole mesh; against the whole mesh an armour shell or a
+  shirt cannot see the bone through the body under it (test Alien 0.042 to 0.389), against the vertex's
+  own piece the 34 validation characters go from 0.597 to 0.587 (flipped soups 0.564 to 0.555);
 - every vertex gets a weight: one in no usable face follows its nearest bone, and a row the small-weight
   cut would empty keeps its uncut heat.
-
-There is no visibility test (Blender casts a ray from every vertex to every bone): tried in a first
-version of this solver, it made the test characters' L1 worse (0.359 against 0.383), and it costs a ray
-per vertex and bone.
 
 HEAT_SCALE = 4 was chosen with a first version of this solver (file orientation, no visibility) on the 34
 validation characters: L1 0.619 / 0.611 / 0.624 / 0.645 at 3 / 4 / 6 / 10 (docs/RESULTS.md "Bone heat
@@ -63,6 +63,8 @@ WEIGHT_CUT = (0.025, 0.05)
 _DISTANCE_FLOOR = 1e-4  # of the mesh's longest side: a vertex on a bone gets a large but finite heat
 _CHUNK = 4096  # vertices per block of the (n, B, 3) distance computation
 _BONE_BLOCK = 16  # bones per block of the solve
+# Pieces with fewer faces never hide a bone from their vertices (a soup's lone triangles, small bits).
+VISIBILITY_MIN_FACES = 8
 
 
 def _weld(V: np.ndarray, F: np.ndarray, radius: float, part_ids) -> np.ndarray:
@@ -259,6 +261,42 @@ def _nearest_bones(points, normals, skeleton: Skeleton) -> tuple[np.ndarray, np.
     return nearest, ties
 
 
+def _hidden_from_nearest_bone(V: np.ndarray, F: np.ndarray, skeleton: Skeleton, ties: np.ndarray):
+    """(n,) bool: vertices whose segment to the closest point of their nearest bone crosses a face of
+    their own welded piece (pieces of at least VISIBILITY_MIN_FACES faces; other pieces never hide).
+    As Blender's bone heat, but tested against the vertex's own piece only: a shell over a body (armour,
+    clothes) still sees the bone through the body under it."""
+    import igl
+
+    n = len(V)
+    hidden = np.zeros(n, bool)
+    graph = scipy.sparse.coo_matrix(
+        (np.ones(F.size, np.int8), (F.reshape(-1), np.roll(F, 1, axis=1).reshape(-1))), shape=(n, n)
+    )
+    _, piece = connected_components(graph, directed=False)
+    face_piece = piece[F[:, 0]]
+    bone = ties.argmax(axis=1)  # the nearest bone (the first of tied ones)
+    heads, tails = skeleton.heads[bone], skeleton.tails[bone]
+    axis = tails - heads
+    along = np.einsum("ij,ij->i", V - heads, axis)
+    t = np.clip(along / np.maximum(np.einsum("ij,ij->i", axis, axis), 1e-300), 0.0, 1.0)
+    target = heads + t[:, None] * axis
+    for p in np.flatnonzero(np.bincount(face_piece) >= VISIBILITY_MIN_FACES):
+        faces = np.ascontiguousarray(F[face_piece == p])
+        vertices = np.flatnonzero(piece == p)
+        ray = target[vertices] - V[vertices]
+        start = V[vertices] + 1e-5 * ray  # off the vertex's own faces, as Blender
+        length = np.linalg.norm(ray, axis=1) * (1.0 - 2e-5)
+        direction = ray / np.maximum(length, 1e-300)[:, None]
+        tree = igl.AABB()
+        tree.init(V, faces)
+        hit, distance, _ = tree.intersect_ray_first(
+            V, faces, np.ascontiguousarray(start), np.ascontiguousarray(direction), float(length.max()) + 1.0
+        )
+        hidden[vertices] = (hit >= 0) & (distance < length)
+    return hidden
+
+
 def cut_small_weights(weights) -> np.ndarray:
     """Blender's cut (WEIGHT_CUT) of an (n,B) heat solution, rows normalised, in the input's float type;
     a row the cut would empty keeps its uncut positive part, and a row with nothing positive is returned
@@ -277,7 +315,14 @@ def cut_small_weights(weights) -> np.ndarray:
 
 
 def bone_heat_weights(
-    vertices, faces, skeleton: Skeleton, *, part_ids=None, heat_scale: float = HEAT_SCALE, return_info=False
+    vertices,
+    faces,
+    skeleton: Skeleton,
+    *,
+    part_ids=None,
+    heat_scale: float = HEAT_SCALE,
+    visibility: bool = True,
+    return_info=False,
 ):
     """(n,B) float32 bone heat weights of every vertex, rows >= 0 summing to 1 (see the module's notes).
 
@@ -289,8 +334,13 @@ def bone_heat_weights(
         Vertices of different parts are never welded together.
     heat_scale : float
         The constant of H = heat_scale / d^2: larger is closer to the nearest bone, smaller smoother.
+    visibility : bool
+        A vertex whose own piece hides its nearest bone gets no heat source (its weight diffuses from
+        its neighbours): `_hidden_from_nearest_bone`. Not on a soup welded again from drifted copies
+        (validation's jittered soups: 0.602 with it, 0.601 without).
     return_info : bool
-        Also return {"weld_fraction", "welded_vertices", "welded_faces", "loose_vertices"}.
+        Also return {"weld_fraction", "welded_vertices", "welded_faces", "loose_vertices",
+        "hidden_vertices"}.
     """
     V, F = validate_mesh(vertices, faces, name="mesh")
     if not isinstance(skeleton, Skeleton):
@@ -311,6 +361,7 @@ def bone_heat_weights(
 
     n_bones = skeleton.n_bones
     weights_used = np.zeros((len(used), n_bones), np.float32)
+    hidden_count = 0
     if len(used):
         import igl
 
@@ -320,6 +371,10 @@ def bone_heat_weights(
         mass = np.clip(mass, 0.0, None)
         nearest, ties = _nearest_bones(Vu, _vertex_normals(Vu, Fu), skeleton)
         heat = mass * heat_scale / np.maximum(nearest, _DISTANCE_FLOOR * extent) ** 2
+        # a soup welded again from drifted copies has no surface exact enough to hide anything behind
+        test = visibility and fraction == WELD_FRACTION
+        hidden = _hidden_from_nearest_bone(Vu, Fu, skeleton, ties) if test else np.zeros(len(Vu), bool)
+        heat[hidden] = 0.0  # no heat source where the piece itself stands between vertex and bone
         ridge = 1e-12 * max(float(heat.mean()), 1e-300)  # keeps rows of area-less vertices solvable
         solve = scipy.sparse.linalg.splu((stiffness + scipy.sparse.diags(heat + ridge)).tocsc()).solve
         share = heat / ties.sum(axis=1)  # the right-hand side M H p, p shared between tied bones
@@ -331,6 +386,7 @@ def bone_heat_weights(
         del raw
         dead = weights_used.sum(axis=1) <= 0
         weights_used[dead] = ties[dead] / ties[dead].sum(axis=1, keepdims=True)
+        hidden_count = int(hidden.sum())
 
     weights = np.empty((n, n_bones), np.float32)
     rep_local = local[representative]
@@ -348,5 +404,6 @@ def bone_heat_weights(
         "welded_vertices": int(len(np.unique(representative))),
         "welded_faces": int(len(welded)),
         "loose_vertices": int(loose.size),
+        "hidden_vertices": hidden_count,
     }
     return weights, info

@@ -137,3 +137,18 @@ def test_bad_options_are_refused(mesh, arguments, message):
     call = skin_weights if "method" in arguments else bone_heat_weights
     with pytest.raises(ValueError, match=message):
         call(V, F, make_skeleton(), **arguments)
+
+
+def test_a_vertex_whose_own_piece_hides_its_nearest_bone_gets_no_heat_source():
+    from wild_meshes import box
+
+    # a closed plate with a bone just above it: the plate's lower face sees that bone only through the
+    # plate itself, so its vertices get no heat source there and take their weight from the upper face
+    V, F = box((0, 0, 0), (1.0, 1.0, 0.1))
+    skeleton = Skeleton(["above", "far"], [[-0.4, 0, 0.2], [3, 0, -3]], [[0.4, 0, 0.2], [3, 0, -2]], [-1, -1])
+    weights, info = bone_heat_weights(V, F, skeleton, return_info=True)
+    lower = V[:, 2] < 0
+    assert info["hidden_vertices"] == lower.sum() > 0
+    assert weights[:, 0].min() > 0.9  # still all on the bone above, through the upper face
+    _, plain = bone_heat_weights(V, F, skeleton, visibility=False, return_info=True)
+    assert plain["hidden_vertices"] == 0
