@@ -47,6 +47,9 @@ from .mesh import validate_mesh
 from .skeleton import Skeleton
 
 HEAT_SCALE = 4.0
+# Bumped whenever the weights this module computes change, so that stored heat weights (training's
+# `.heat.npy` beside each sample) are recomputed: 2 = with the visibility rule.
+HEAT_VERSION = 2
 # Vertices closer than this fraction of the mesh's longest side are one vertex (Blender's Merge by
 # Distance default, 1e-4 m, is 5e-5 of a 2 m character).
 WELD_FRACTION = 1e-5

@@ -1176,16 +1176,19 @@ def test_a_heat_prior_run_keeps_heat_rows_starts_at_bone_heat_and_exports_a_matc
     head = metadata["architecture"]["head"]
     assert head["heat_prior"] and not head["distance_prior"]
     assert metadata["metrics"]["numpy_parity"]["max_abs_weight_difference"] < 1e-5
-    heat_files = sorted((cache["pre"] / "samples").glob("skin_*.heat.npy"))
+    from cagenet_engine.heat import HEAT_VERSION
+
+    heat_files = sorted((cache["pre"] / "samples").glob(f"skin_*.heat{HEAT_VERSION}.npy"))
     assert heat_files  # every skinning sample of the run gained its heat rows beside it
-    with np.load(str(heat_files[0]).replace(".heat.npy", ".npz")) as sample:
+    sample_file = str(heat_files[0]).replace(f".heat{HEAT_VERSION}.npy", ".npz")
+    with np.load(sample_file) as sample:
         heat = np.load(heat_files[0])
         assert heat.shape == sample["weights"].shape
         np.testing.assert_allclose(heat.sum(axis=1), 1.0, atol=1e-5)
     # untrained, the net's weights are heat's: the head's last layer is zero and the scale is 1
     from training.model import TorchOperators
 
-    record = json.loads(str(np.load(str(heat_files[0]).replace(".heat.npy", ".npz"))["record_json"]))
+    record = json.loads(str(np.load(sample_file)["record_json"]))
     record["heat_path"] = str(heat_files[0])
     samples = dataset.CageSampleDataset(
         [[record]], seed=0, device=torch.device("cpu"), k=24, cache_dir=cache["pre"],

@@ -74,7 +74,7 @@ class PreprocessOptions:
         `eps_values` must hold a single value, which is ignored, and `cage_faces` is unused).
     heat_prior : bool
         Skinning only: also keep the bone heat weights of the sample's rows (`cagenet_engine.
-        bone_heat_weights` on the variant's mesh and skeleton) in a ``.heat.npy`` beside the sample, for
+        bone_heat_weights` on the variant's mesh and skeleton) in a ``.heat<version>.npy`` beside it, for
         a net that learns a correction to heat. Not part of the cache key: the other arrays do not
         depend on it, so samples cached without it gain the file on the next run that asks.
     """
@@ -463,8 +463,11 @@ def _feature_spec() -> list:
 
 
 def heat_path_of(sample_path: Path) -> Path:
-    """Where a skinning sample's bone heat rows are kept (`PreprocessOptions.heat_prior`)."""
-    return Path(sample_path).with_suffix(".heat.npy")
+    """Where a skinning sample's bone heat rows are kept (`PreprocessOptions.heat_prior`), named by
+    `cagenet_engine.heat.HEAT_VERSION` so that a change in the heat is recomputed, not reused."""
+    from cagenet_engine.heat import HEAT_VERSION
+
+    return Path(sample_path).with_suffix(f".heat{HEAT_VERSION}.npy")
 
 
 def _ensure_heat(sample_path: Path, variant: MeshVariant, character, bones, rows) -> str:
