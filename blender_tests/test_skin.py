@@ -520,7 +520,10 @@ def test_rigid_parts_by_default_give_each_eye_one_bone_and_the_option_turns_it_o
     for eye in (weights[:half], weights[half:]):
         assert (eye == eye[0]).all() and eye[0].max() == 1.0
 
+    # Off, the eyes keep the method's own weights: bone heat already puts them on the head alone (the
+    # eye hides the head's bone from its own far side), the network spreads them over several bones.
     bpy.context.scene.cagenet_skin.rigid_parts = False
+    bpy.context.scene.cagenet_skin.method = "network"
     assert bpy.ops.object.cagenet_skin() == {"FINISHED"}
     _, counts = bone_weights(eyes)
     assert counts.max() > 1
