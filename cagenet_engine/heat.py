@@ -284,9 +284,14 @@ def _hidden_from_nearest_bone(V: np.ndarray, F: np.ndarray, skeleton: Skeleton, 
     along = np.einsum("ij,ij->i", V - heads, axis)
     t = np.clip(along / np.maximum(np.einsum("ij,ij->i", axis, axis), 1e-300), 0.0, 1.0)
     target = heads + t[:, None] * axis
-    for p in np.flatnonzero(np.bincount(face_piece) >= VISIBILITY_MIN_FACES):
-        faces = np.ascontiguousarray(F[face_piece == p])
-        vertices = np.flatnonzero(piece == p)
+    # the faces and vertices of each piece, grouped once (a mesh may have thousands of pieces)
+    face_order = np.argsort(face_piece, kind="stable")
+    face_bounds = np.searchsorted(face_piece[face_order], np.arange(piece.max() + 2))
+    vertex_order = np.argsort(piece, kind="stable")
+    vertex_bounds = np.searchsorted(piece[vertex_order], np.arange(piece.max() + 2))
+    for p in np.flatnonzero(np.diff(face_bounds) >= VISIBILITY_MIN_FACES):
+        faces = np.ascontiguousarray(F[face_order[face_bounds[p]:face_bounds[p + 1]]])
+        vertices = vertex_order[vertex_bounds[p]:vertex_bounds[p + 1]]
         ray = target[vertices] - V[vertices]
         start = V[vertices] + 1e-5 * ray  # off the vertex's own faces, as Blender
         length = np.linalg.norm(ray, axis=1) * (1.0 - 2e-5)
