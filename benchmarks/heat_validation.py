@@ -17,8 +17,8 @@ import numpy as np
 
 from cagenet_engine import RIGGING_MAX_INFLUENCES, RIGGING_PRUNE_THRESHOLD, metrics, skin_weights
 from training.data.character import load_character
-from training.evaluation.measure import split_characters
-from training.evaluation.store import weights_stem
+from training.evaluation.measure import artist_target, split_characters
+from training.evaluation.store import stored_weights, weights_stem
 
 ROOT = Path(__file__).resolve().parents[1]
 CLEAN_UP = {"max_influences": RIGGING_MAX_INFLUENCES, "prune_threshold": RIGGING_PRUNE_THRESHOLD}
@@ -42,15 +42,12 @@ def main(argv=None):
     table = {}
     for relative_path, cache_file in characters:
         character = load_character(cache_file)
-        skeleton, deform = character.skeleton(deform_only=True)
-        target = np.clip(character.weights[:, deform].astype(np.float64), 0.0, None)
+        skeleton, target = artist_target(character)
         row = {}
-        stem = f"{weights_stem(relative_path)}-clean-ours.npz"
-        stored = None if args.eval is None else args.eval / "weights" / stem
-        if stored is not None and stored.is_file():
-            with np.load(stored) as archive:
-                network = archive["weights"].astype(np.float64)
-            row["network (stored)"] = metrics.skinning_metrics(network, target)
+        stem = weights_stem(relative_path)
+        stored = {} if args.eval is None else stored_weights(args.eval, stem, "clean", ["ours"])
+        if "ours" in stored:
+            row["network (stored)"] = metrics.skinning_metrics(stored["ours"], target)
         for name, options in HEAT_RUNS.items():
             weights = skin_weights(character.vertices, character.faces, skeleton, **options)
             row[name] = metrics.skinning_metrics(weights.astype(np.float64), target)

@@ -26,8 +26,8 @@ import scipy.sparse.linalg
 
 from cagenet_engine import CageBinding, CageOperators, build_cage, metrics, volumetric_bone_distance
 from training.data.character import load_character
-from training.evaluation.measure import split_characters
-from training.evaluation.store import weights_stem
+from training.evaluation.measure import artist_target, split_characters
+from training.evaluation.store import stored_weights, weights_stem
 
 ROOT = Path(__file__).resolve().parents[1]
 HEAT_SCALES = (3.0, 10.0, 30.0)
@@ -80,14 +80,12 @@ def main(argv=None):
     characters, _ = split_characters(args.cache, args.split, args.subset)
     table = {}
     for relative_path, cache_file in characters:
-        stored = args.eval / "weights" / f"{weights_stem(relative_path)}-clean-ours.npz"
-        if not stored.is_file():
+        stored = stored_weights(args.eval, weights_stem(relative_path), "clean", ["ours"])
+        if "ours" not in stored:
             continue
         character = load_character(cache_file)
-        skeleton, deform = character.skeleton(deform_only=True)
-        target = np.clip(character.weights[:, deform].astype(np.float64), 0.0, None)
-        with np.load(stored) as archive:
-            ours = archive["weights"].astype(np.float64)
+        skeleton, target = artist_target(character)
+        ours = stored["ours"]
         heat = cage_heat(character, skeleton, HEAT_SCALES)
         row = {"network": scores(ours, target)}
         row.update({f"cage heat c={c:g}": scores(w, target) for c, w in heat.items()})

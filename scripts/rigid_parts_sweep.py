@@ -26,8 +26,8 @@ from cagenet_engine.rigid import (
     vertex_areas,
 )
 from training.data.character import load_character
-from training.evaluation.measure import split_characters
-from training.evaluation.store import weights_stem
+from training.evaluation.measure import artist_target, split_characters
+from training.evaluation.store import stored_weights, weights_stem
 
 ROOT = Path(__file__).resolve().parents[1]
 ARTIST_RIGID = 0.95  # an artist's piece counts as weighted to one bone above this share
@@ -53,14 +53,12 @@ def main(argv=None):
     hard = set(split.get("hard_surface", []))
     rows = []
     for relative_path, cache_file in characters:
-        path = args.eval / "weights" / f"{weights_stem(relative_path)}-clean-{args.method}.npz"
-        if not path.is_file():
+        stored = stored_weights(args.eval, weights_stem(relative_path), "clean", [args.method])
+        if args.method not in stored:
             continue
         character = load_character(cache_file)
-        _, deform = character.skeleton(deform_only=True)
-        target = np.clip(character.weights[:, deform].astype(np.float64), 0.0, None)
-        with np.load(path) as stored:
-            predicted = stored["weights"].astype(np.float64)
+        _, target = artist_target(character)
+        predicted = stored[args.method]
         base = metrics.skinning_metrics(predicted, target)
         # How rigid the artist made the pieces: the artist's own dominant bone carries >= ARTIST_RIGID of
         # a piece of RIGID_MIN_FACES faces or more.

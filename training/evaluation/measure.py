@@ -195,6 +195,13 @@ def _ours(method, mesh, skeleton, options):
     return baselines.BaselineResult(np.asarray(weights, np.float64), seconds, False)
 
 
+def artist_target(character):
+    """(deform-only Skeleton, (n, D) float64 artists' weights of its bones, clipped at 0): what the
+    skinning of a cached character is scored against."""
+    skeleton, deform = character.skeleton(deform_only=True)
+    return skeleton, np.clip(character.weights[:, deform].astype(np.float64), 0.0, None)
+
+
 def deformation_with_rest_for_unweighted(vertices, predicted, target, frames):
     """`metrics.deformation_distances`, where vertices with no predicted weight stay at rest.
 
