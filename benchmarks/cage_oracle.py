@@ -23,7 +23,7 @@ import numpy as np
 
 from cagenet_engine import CageBinding, build_cage, metrics
 from training.data.character import load_character
-from training.evaluation.measure import split_characters
+from training.evaluation.measure import artist_target, split_characters
 
 ROOT = Path(__file__).resolve().parents[1]
 RIDGE = 1e-3
@@ -66,8 +66,7 @@ def main(argv=None):
     scores = {budget: [] for budget in budgets}
     for relative_path, cache_file in characters:
         character = load_character(cache_file)
-        _, deform = character.skeleton(deform_only=True)
-        target = np.clip(character.weights[:, deform].astype(np.float64), 0.0, None)
+        _, target = artist_target(character)
         weighted = np.flatnonzero(target.sum(axis=1) > 0)
         fit_rows = rng.choice(weighted, size=min(args.rows, len(weighted)), replace=False)
         cells = []
