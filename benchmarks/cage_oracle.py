@@ -17,15 +17,13 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
 import numpy as np
 
 from cagenet_engine import CageBinding, build_cage, metrics
 from training.data.character import load_character
-from training.evaluation.measure import artist_target, split_characters
+from training.evaluation.measure import add_character_arguments, artist_target, split_characters
 
-ROOT = Path(__file__).resolve().parents[1]
 RIDGE = 1e-3
 LOG_FLOOR = 1e-3
 
@@ -53,12 +51,10 @@ def main(argv=None):
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--subset", default="test")
     parser.add_argument("--budgets", default="3000,12000", help="cage face budgets (target faces)")
     parser.add_argument("--eps", type=float, default=0.01)
     parser.add_argument("--rows", type=int, default=4000, help="mesh vertices the fit uses")
-    parser.add_argument("--cache", type=Path, default=ROOT / "out" / "characters")
-    parser.add_argument("--split", type=Path, default=ROOT / "training" / "split.json")
+    add_character_arguments(parser, subset="test")
     args = parser.parse_args(argv)
     budgets = [int(b) for b in args.budgets.split(",")]
     characters, _ = split_characters(args.cache, args.split, args.subset)

@@ -17,10 +17,14 @@ import numpy as np
 
 from cagenet_engine import RIGGING_MAX_INFLUENCES, RIGGING_PRUNE_THRESHOLD, metrics, skin_weights
 from training.data.character import load_character
-from training.evaluation.measure import artist_target, split_characters
+from training.evaluation.measure import (
+    add_character_arguments,
+    artist_target,
+    print_mean_table,
+    split_characters,
+)
 from training.evaluation.store import stored_weights, weights_stem
 
-ROOT = Path(__file__).resolve().parents[1]
 CLEAN_UP = {"max_influences": RIGGING_MAX_INFLUENCES, "prune_threshold": RIGGING_PRUNE_THRESHOLD}
 HEAT_RUNS = {
     "bone heat": {},
@@ -34,9 +38,7 @@ def main(argv=None):
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--eval", type=Path, help="an evaluate.py --out folder with the network's weights")
-    parser.add_argument("--subset", default="validation")
-    parser.add_argument("--cache", type=Path, default=ROOT / "out" / "characters")
-    parser.add_argument("--split", type=Path, default=ROOT / "training" / "split.json")
+    add_character_arguments(parser)
     args = parser.parse_args(argv)
     characters, _ = split_characters(args.cache, args.split, args.subset)
     table = {}
@@ -54,10 +56,7 @@ def main(argv=None):
         print(relative_path, " ".join(f"{name}: {m['l1']:.3f}" for name, m in row.items()), flush=True)
         for name, found in row.items():
             table.setdefault(name, []).append((found["l1"], found["f1"]))
-    print(f"\n| {args.subset} | characters | L1 | F1 % |\n|---|---|---|---|")
-    for name, values in table.items():
-        l1, f1 = np.mean(values, axis=0)
-        print(f"| {name} | {len(values)} | {l1:.3f} | {100 * f1:.1f} |")
+    print_mean_table(args.subset, table)
 
 
 if __name__ == "__main__":

@@ -26,10 +26,14 @@ import scipy.sparse.linalg
 
 from cagenet_engine import CageBinding, CageOperators, build_cage, metrics, volumetric_bone_distance
 from training.data.character import load_character
-from training.evaluation.measure import artist_target, split_characters
+from training.evaluation.measure import (
+    add_character_arguments,
+    artist_target,
+    print_mean_table,
+    split_characters,
+)
 from training.evaluation.store import stored_weights, weights_stem
 
-ROOT = Path(__file__).resolve().parents[1]
 HEAT_SCALES = (3.0, 10.0, 30.0)
 BLEND_SCALE = 10.0
 BLENDS = (0.0, 0.25, 0.5, 0.75, 1.0)
@@ -73,9 +77,7 @@ def main(argv=None):
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--eval", type=Path, required=True, help="an evaluate.py --out folder")
-    parser.add_argument("--subset", default="validation")
-    parser.add_argument("--cache", type=Path, default=ROOT / "out" / "characters")
-    parser.add_argument("--split", type=Path, default=ROOT / "training" / "split.json")
+    add_character_arguments(parser)
     args = parser.parse_args(argv)
     characters, _ = split_characters(args.cache, args.split, args.subset)
     table = {}
@@ -103,10 +105,7 @@ def main(argv=None):
         )
         for name, value in row.items():
             table.setdefault(name, []).append(value)
-    print(f"\n| {args.subset} ({len(table.get('network', []))} characters) | L1 | F1 % |\n|---|---|---|")
-    for name, values in table.items():
-        l1, f1 = np.mean(values, axis=0)
-        print(f"| {name} | {l1:.3f} | {100 * f1:.1f} |")
+    print_mean_table(args.subset, table)
 
 
 if __name__ == "__main__":

@@ -26,10 +26,9 @@ from cagenet_engine.rigid import (
     vertex_areas,
 )
 from training.data.character import load_character
-from training.evaluation.measure import artist_target, split_characters
+from training.evaluation.measure import add_character_arguments, artist_target, split_characters
 from training.evaluation.store import stored_weights, weights_stem
 
-ROOT = Path(__file__).resolve().parents[1]
 ARTIST_RIGID = 0.95  # an artist's piece counts as weighted to one bone above this share
 
 
@@ -38,9 +37,7 @@ def main(argv=None):
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--eval", type=Path, required=True, help="an evaluate.py --out folder")
-    parser.add_argument("--subset", default="validation")
-    parser.add_argument("--cache", type=Path, default=ROOT / "out" / "characters")
-    parser.add_argument("--split", type=Path, default=ROOT / "training" / "split.json")
+    add_character_arguments(parser)
     parser.add_argument("--method", default="ours")
     parser.add_argument("--shares", default="0.5,0.6,0.7,0.8,0.9")
     parser.add_argument(

@@ -86,6 +86,25 @@ def make_variant(character, variant, rng):
 SUBSETS = ("test", "validation", "train", "all")
 
 
+_REPO = Path(__file__).resolve().parents[2]
+
+
+def add_character_arguments(parser, *, subset="validation"):
+    """--subset, --cache and --split of a script that reads one subset of the cached characters
+    (`split_characters`)."""
+    parser.add_argument("--subset", default=subset)
+    parser.add_argument("--cache", type=Path, default=_REPO / "out" / "characters")
+    parser.add_argument("--split", type=Path, default=_REPO / "training" / "split.json")
+
+
+def print_mean_table(title, table):
+    """A markdown table of {name: [(L1, F1), ...]}: the characters, mean L1 and mean F1 % of each row."""
+    print(f"\n| {title} | characters | L1 | F1 % |\n|---|---|---|---|")
+    for name, values in table.items():
+        l1, f1 = np.mean(values, axis=0)
+        print(f"| {name} | {len(values)} | {l1:.3f} | {100 * f1:.1f} |")
+
+
 def split_characters(cache_dir, split_path, subset="test", only=None):
     """[(relative path, cache file path)] of one subset of the split that loaded, optionally filtered.
 
