@@ -48,8 +48,9 @@ from .skeleton import Skeleton
 
 HEAT_SCALE = 4.0
 # Bumped whenever the weights this module computes change, so that stored heat weights (training's
-# `.heat.npy` beside each sample) are recomputed: 2 = with the visibility rule.
-HEAT_VERSION = 2
+# `.heat.npy` beside each sample) are recomputed: 2 = with the visibility rule, 3 = soups welded
+# along matching edges first.
+HEAT_VERSION = 3
 # Vertices closer than this fraction of the mesh's longest side are one vertex (Blender's Merge by
 # Distance default, 1e-4 m, is 5e-5 of a 2 m character).
 WELD_FRACTION = 1e-5
@@ -60,6 +61,14 @@ WELD_FRACTION = 1e-5
 # distance collapses dense meshes (mannequiny's 41K vertices: 0.199 clean, 0.54 at 0.005, 0.78 at 0.01).
 LONE_FACE_SHARE = 0.5
 SOUP_WELD_FRACTION = 5e-3
+# Before those vertex joins, a soup's faces are joined along matching edges: two edges whose ends lie
+# within SOUP_EDGE_FRACTION of each other (either way round), each the other's best match, so that the
+# copies of one vertex are joined before copies of different ones. Validation's jittered soups, L1: 0.601
+# with vertex joins alone; with matching edges first at 0.005 / 0.0075 / 0.01, 0.608 / 0.592 / 0.591
+# (every edge's best match, mutual or not: 0.598 at 0.0075); matching edges alone at 0.01, 0.629. The
+# vertex joins still merge pieces that touch (the Alien's helmet and head); keeping them to vertices that
+# matching edges left alone did not help (0.591).
+SOUP_EDGE_FRACTION = 1e-2
 # Blender's cut of small weights (WEIGHT_LIMIT_END, WEIGHT_LIMIT_START): dropped below the first, faded in
 # up to the second.
 WEIGHT_CUT = (0.025, 0.05)
@@ -156,22 +165,62 @@ except ImportError:  # a Blender without numba: the same loop in Python, slower 
     pass
 
 
+def _matching_edge_joins(V: np.ndarray, F: np.ndarray, radius: float, part_ids) -> np.ndarray:
+    """(k,2) vertex joins of a soup's matching edges, best matches first.
+
+    Two face edges match when each end of one lies within `radius` of an end of the other (either way
+    round) and each is the other's best match (least sum of the two end distances); a match joins the
+    two pairs of ends."""
+    edges = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]).astype(np.int64)
+    middles = 0.5 * (V[edges[:, 0]] + V[edges[:, 1]])
+    pairs = cKDTree(middles).query_pairs(radius, output_type="ndarray").astype(np.int64).reshape(-1, 2)
+    a, b = edges[pairs[:, 0]], edges[pairs[:, 1]]
+
+    def gap(i, j):
+        return np.linalg.norm(V[i] - V[j], axis=1)
+
+    straight = np.maximum(gap(a[:, 0], b[:, 0]), gap(a[:, 1], b[:, 1]))
+    crossed = np.maximum(gap(a[:, 0], b[:, 1]), gap(a[:, 1], b[:, 0]))
+    swap = gap(a[:, 0], b[:, 1]) + gap(a[:, 1], b[:, 0]) < gap(a[:, 0], b[:, 0]) + gap(a[:, 1], b[:, 1])
+    cost = np.where(swap, gap(a[:, 0], b[:, 1]) + gap(a[:, 1], b[:, 0]),
+                    gap(a[:, 0], b[:, 0]) + gap(a[:, 1], b[:, 1]))
+    keep = np.where(swap, crossed, straight) < radius
+    if part_ids is not None:
+        keep &= part_ids[a[:, 0]] == part_ids[b[:, 0]]
+    pairs, a, b, swap, cost = pairs[keep], a[keep], b[keep], swap[keep], cost[keep]
+    # each edge's best match, over the pairs it is in either way round
+    both = np.concatenate([pairs, pairs[:, ::-1]])
+    both_cost = np.concatenate([cost, cost])
+    order = np.lexsort((both_cost, both[:, 0]))
+    first = np.ones(len(order), bool)
+    first[1:] = both[order[1:], 0] != both[order[:-1], 0]
+    best = np.full(len(edges), -1, np.int64)
+    best[both[order[first], 0]] = both[order[first], 1]
+    mutual = (best[pairs[:, 0]] == pairs[:, 1]) & (best[pairs[:, 1]] == pairs[:, 0])
+    a, b, swap, cost = a[mutual], b[mutual], swap[mutual], cost[mutual]
+    b = np.where(swap[:, None], b[:, ::-1], b)
+    order = np.argsort(cost, kind="stable")
+    return np.stack([a[order], b[order]], axis=2).reshape(-1, 2)
+
+
 def _weld_keeping_faces(V: np.ndarray, F: np.ndarray, radius: float, part_ids) -> np.ndarray:
     """(n,) int64 representative of every vertex of a soup whose copies of a vertex have drifted apart.
 
-    Any two vertices closer than `radius` are joined, nearest first, except where the join would put two
-    corners of one face into one vertex (that would collapse the face)."""
+    Matching edges are joined first (`_matching_edge_joins`, up to SOUP_EDGE_FRACTION / SOUP_WELD_FRACTION
+    times `radius`), then any two vertices closer than `radius`, nearest first; a join that would put two
+    corners of one face into one vertex (collapsing the face) is skipped."""
     n = len(V)
     pairs = cKDTree(V).query_pairs(radius, output_type="ndarray")
     if part_ids is not None and len(pairs):
         pairs = pairs[part_ids[pairs[:, 0]] == part_ids[pairs[:, 1]]]
     order = np.argsort(np.linalg.norm(V[pairs[:, 0]] - V[pairs[:, 1]], axis=1), kind="stable")
-    joins = np.ascontiguousarray(pairs[order], dtype=np.int64).reshape(-1, 2)
+    edge_joins = _matching_edge_joins(V, F, SOUP_EDGE_FRACTION / SOUP_WELD_FRACTION * radius, part_ids)
     corners = F.reshape(-1)
     by_vertex = np.argsort(corners, kind="stable")
     face_start = np.zeros(n + 1, np.int64)
     np.cumsum(np.bincount(corners, minlength=n), out=face_start[1:])
     vertex_faces = (by_vertex // 3).astype(np.int64)
+    joins = np.ascontiguousarray(np.concatenate([edge_joins, pairs[order].reshape(-1, 2)]), dtype=np.int64)
     roots = _join_keeping_faces(joins, n, np.ascontiguousarray(F, np.int64), face_start, vertex_faces)
     first = np.full(n, n, np.int64)
     np.minimum.at(first, roots, np.arange(n))
@@ -183,8 +232,9 @@ def weld_for_heat(vertices, faces, *, part_ids=None) -> tuple[np.ndarray, np.nda
 
     First vertices closer than WELD_FRACTION of the mesh's longest side become one. If that leaves more
     than LONE_FACE_SHARE of the faces sharing no vertex (a soup whose copies of a vertex do not coincide,
-    such as a jittered one), the copies are joined again up to SOUP_WELD_FRACTION apart, nearest first,
-    never two corners of one face together. Faces that collapse are dropped.
+    such as a jittered one), the faces are joined along matching edges, then the copies up to
+    SOUP_WELD_FRACTION apart, nearest first, never two corners of one face together. Faces that collapse
+    are dropped.
     """
     V, F = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
     extent = float(np.ptp(V, axis=0).max()) if len(V) > 1 else 0.0

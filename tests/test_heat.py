@@ -4,12 +4,14 @@ wild forms of one mesh (soup, flipped faces, drifted copies, another scale)."""
 import numpy as np
 import pytest
 from test_pipeline import BONES, make_skeleton
-from wild_meshes import humanoid, triangle_soup
+from wild_meshes import humanoid, triangle_soup, uv_sphere
 
 from cagenet_engine import DEFAULT_SKIN_METHOD, SKIN_METHODS, bone_heat_weights, skin_weights
 from cagenet_engine.heat import (
+    SOUP_EDGE_FRACTION,
     SOUP_WELD_FRACTION,
     WELD_FRACTION,
+    _matching_edge_joins,
     cut_small_weights,
     heat_distances,
     weld_for_heat,
@@ -70,6 +72,33 @@ def test_a_soup_whose_copies_drifted_apart_is_welded_again(mesh, clean):
     unwelded = np.abs(bone_heat_weights(drifted, soup_F, make_skeleton(), heat_scale=4.0) - weights).max()
     assert unwelded == 0.0  # deterministic
     assert np.abs(weights - clean[0][F.ravel()]).sum(axis=1).mean() < 0.05
+
+
+def _two_touching_spheres():
+    """A head and a helmet: two spheres, tessellated differently, whose surfaces lie closer than the
+    soup weld distance all over (0.004 apart, on a mesh 2 wide): close vertices that are not copies of
+    one vertex."""
+    first_V, first_F = uv_sphere((0.0, 0.0, 0.0), 1.0)
+    second_V, second_F = uv_sphere((0.0, 0.0, 0.0), 1.004, n_rings=11, n_segments=23)
+    V = np.concatenate([first_V, second_V])
+    F = np.concatenate([first_F, second_F + len(first_V)])
+    return V, F
+
+
+def _drifted_soup(V, F, sigma, seed=4):
+    soup_V, soup_F = triangle_soup(V, F, flip_fraction=0.5)
+    source = F.reshape(-1)  # triangle_soup gives every corner its own vertex, in face order
+    noise = np.random.default_rng(seed).normal(scale=sigma * np.ptp(V, axis=0).max(), size=soup_V.shape)
+    return soup_V + noise, soup_F, source
+
+
+def test_matching_edges_join_copies_of_one_vertex_only():
+    V, F = _two_touching_spheres()
+    drifted, soup_F, source = _drifted_soup(V, F, 1e-3)
+    extent = np.ptp(drifted, axis=0).max()
+    joins = _matching_edge_joins(drifted, soup_F, SOUP_EDGE_FRACTION * extent, None)
+    assert len(joins) > 0.9 * 3 * len(F)  # nearly every edge of a closed mesh matches its twin: 2 joins each
+    assert (source[joins[:, 0]] == source[joins[:, 1]]).mean() > 0.999
 
 
 def test_the_heat_does_not_depend_on_the_scale(mesh, clean):
