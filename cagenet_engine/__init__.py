@@ -54,6 +54,10 @@ _EXPORTS = {
     "skinning_metrics": "metrics",
     "deformation_distances": "metrics",
     "segmentation_accuracy": "metrics",
+    "humanoid_labels": "humanoid",
+    "HumanoidLabels": "humanoid",
+    "bone_side": "humanoid",
+    "name_tokens": "humanoid",
 }
 
 __all__ = sorted(_EXPORTS)

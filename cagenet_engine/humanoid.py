@@ -1,4 +1,7 @@
-"""Humanoid segmentation labels from artist skin weights, robust to bone naming conventions. numpy only.
+"""Humanoid segmentation labels from a skeleton and skin weights, robust to bone naming conventions.
+
+numpy only. Training labels its ground truth with the artists' weights; `segment(..., skeleton=...)` labels
+a mesh with bone heat weights of the user's armature, by the same rules.
 
 Each vertex gets the label of its dominant bone; each bone gets one of the 8 labels of the human
 segmentation benchmark (`SEGMENT_LABELS`) by its place in the skeleton:
@@ -33,7 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cagenet_engine import SEGMENT_LABELS
+from .specification import SEGMENT_LABELS
 
 HEAD, TORSO, UPPER_ARM, LOWER_ARM, HAND, UPPER_LEG, LOWER_LEG, FOOT = (
     SEGMENT_LABELS.index(name)
@@ -111,23 +114,6 @@ def _name_level(name):
     if _has_word(name, _TORSO_WORDS):
         return 0
     return None
-
-
-def face_labels(vertex_labels, faces):
-    """(m,) int64 face labels: the label two or three corners share, else the first corner's."""
-    corners = np.asarray(vertex_labels)[np.asarray(faces)]
-    labels = corners[:, 0].copy()
-    second_third = corners[:, 1] == corners[:, 2]
-    labels[second_third] = corners[second_third, 1]
-    return labels.astype(np.int64)
-
-
-def character_labels(character):
-    """`humanoid_labels` of a `training.data.character.Character`; its rigid props (weapons, shields,
-    parts parented to one bone) do not count as body when telling legs from arms."""
-    body = character.part_rigid_bone[character.part_ids] < 0
-    return humanoid_labels(character.bone_names, character.heads, character.parents,
-                           character.vertices, character.weights, body=body if body.any() else None)
 
 
 def humanoid_labels(bone_names, heads, parents, vertices, weights, *, side_tolerance=0.02, body=None):

@@ -29,6 +29,7 @@ from .cage import build_cage
 from .checkpoint import CheckpointError, checkpoint_paths
 from .features import DEFAULT_RESOLUTION, volumetric_bone_distance
 from .heat import bone_heat_weights
+from .humanoid import humanoid_labels
 from .mesh import normalise_unit_box, validate_mesh
 from .mvc import CageBinding
 from .network import (
@@ -73,6 +74,7 @@ _HEAT_STAGES = (("validate", 0.02), ("heat", 0.93), ("postprocess", 0.05))
 # skin_weights' methods: bone heat on the welded mesh (`heat.bone_heat_weights`), or the network on the cage
 SKIN_METHODS = ("heat", "network")
 DEFAULT_SKIN_METHOD = "heat"
+_ARMATURE_STAGES = (("validate", 0.02), ("heat", 0.90), ("labels", 0.08))
 _SEGMENT_STAGES = (
     ("validate", 0.01), ("cage", 0.45), ("operators", 0.20), ("features", 0.01), ("network", 0.03),
     ("mapping", 0.28), ("postprocess", 0.02),
@@ -596,6 +598,7 @@ def segment(
     vertices,
     faces,
     *,
+    skeleton: Skeleton | None = None,
     part_ids=None,
     cage_faces: int | None = None,
     eps: float = 0.005,
@@ -611,6 +614,13 @@ def segment(
     vertices, faces, part_ids, cage_faces, progress, cache_dir, return_info : as in `skin_weights`.
         A checkpoint with positions among its inputs (seg input "xyz_hks") takes +Z of `vertices` as
         up: pass world space with the character standing along +Z (Blender's convention).
+    skeleton : Skeleton, optional
+        The character's armature, in the frame of `vertices` (+Z up). When given and humanoid, the
+        labels come from it and no network runs: every vertex takes the label of the bone that dominates
+        its bone heat weights (`skin_weights`' default, Rigid Parts on), and every bone its label by its
+        place in the skeleton (`humanoid_labels`: sides, limb chains, levels, head). A skeleton that is
+        not humanoid (no two arms, two legs and a head above them) falls back on the network, and
+        info["armature"] says why.
     eps : float
         Cage offset in unit-box units; the paper tests segmentation at 0.005.
     checkpoint : path, optional
@@ -619,9 +629,16 @@ def segment(
     Returns
     -------
     labels : (n,) int64 in [0, len(SEGMENT_LABELS)), or (labels, info) when `return_info`; info has
-    per-stage "seconds", cage facts and "vertex_logits" (n, 8) float32 (pass them to `face_labels` for
-    per-face labels).
+    "method" ("armature" or "network"), per-stage "seconds" and "vertex_logits" (n, 8) float32 (pass
+    them to `face_labels` for per-face labels; one-hot labels from the armature), cage facts from the
+    network, and "armature" (the reason a skeleton given was not used) when it fell back.
     """
+    armature_reason = None
+    if skeleton is not None:
+        labels, info = _armature_segment(vertices, faces, skeleton, part_ids, progress)
+        if labels is not None:
+            return (labels, info) if return_info else labels
+        armature_reason = info["armature"]
     stages = _Stages(_SEGMENT_STAGES, progress)
     V_unit, F, ids, _ = _prepare(vertices, faces, part_ids, cage_faces, eps, stages)
     path = _resolve_checkpoint(checkpoint, DEFAULT_SEG_CHECKPOINT, "segmentation", "training/train_seg.py")
@@ -650,7 +667,39 @@ def segment(
     info = {
         "seconds": stages.seconds,
         "checkpoint": str(path),
+        "method": "network",
         "vertex_logits": mesh_logits.astype(np.float32),
         **_cage_info(cage, operators, ids),
     }
+    if armature_reason is not None:
+        info["armature"] = armature_reason
+    return labels, info
+
+
+def _armature_segment(vertices, faces, skeleton, part_ids, progress):
+    """(labels, info) from a humanoid skeleton (see `segment`), or (None, {"armature": reason})."""
+    stages = _Stages(_ARMATURE_STAGES, progress)
+    stages.start("validate")
+    V, F = validate_mesh(vertices, faces, name="mesh")
+    ids = _check_part_ids(part_ids, len(V))
+    if not isinstance(skeleton, Skeleton):
+        raise ValueError(
+            f"skeleton must be a cagenet_engine.Skeleton(names, heads, tails, parents) or None, got "
+            f"{type(skeleton).__name__}"
+        )
+    stages.start("heat")
+    # Rigid Parts on, every vertex counting as body when telling legs from arms: on the 15 validation
+    # humanoids 81.5% of faces right, against 80.5% with rigid pieces left out of the body, 81.5% without
+    # Rigid Parts (the same on flipped soups)
+    weights = rigid_part_weights(V, F, bone_heat_weights(V, F, skeleton, part_ids=ids), part_ids=ids)
+    stages.start("labels")
+    labelled = humanoid_labels(skeleton.names, skeleton.heads, skeleton.parents, V, weights)
+    if not labelled.humanoid:
+        return None, {"armature": f"the armature is not humanoid: {labelled.reason}"}
+    labels = labelled.vertex_labels.astype(np.int64)
+    stages.finish()
+    one_hot = np.zeros((len(V), len(SEGMENT_LABELS)), np.float32)
+    one_hot[np.arange(len(V)), labels] = 1.0
+    info = {"method": "armature", "seconds": stages.seconds, "vertex_logits": one_hot,
+            "bone_labels": labelled.bone_labels, "n_parts": None if ids is None else int(len(np.unique(ids)))}
     return labels, info

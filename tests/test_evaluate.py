@@ -371,18 +371,20 @@ def test_add_on_clean_up_and_the_no_cage_baseline_run_as_methods(tmp_path, monke
         measure.run_skin_method("nocage", mesh, bones, options)
 
 
-def test_segmentation_tables_keep_the_methods_apart_and_the_target_reads_ours_only():
+def test_segmentation_tables_keep_the_methods_apart_and_the_targets_read_ours_and_the_armature():
     rows = [
         {"character": "a/x.glb", "variant": v, "method": m, "accuracy": acc, "failed": False}
         for v in measure.SEG_VARIANTS
-        for m, acc in (("ours", 0.8), ("nocage", 0.3))
+        for m, acc in (("ours", 0.8), ("armature", 0.95), ("nocage", 0.3))
     ]
     table = tables.segmentation_table(rows)
     assert "| Cage Skin (ours) | soup | 1 | 0 | 80.0 |" in table
     assert "| DiffusionNet without cage | soup | 1 | 0 | 30.0 |" in table
-    assert "| x | 80.0 | 80.0 | 80.0 | 30.0 | 30.0 | 30.0 |" in table
+    assert "| x | 80.0 | 80.0 | 80.0 | 95.0 | 95.0 | 95.0 | 30.0 | 30.0 | 30.0 |" in table
     targets = tables.targets_section([], rows)
-    assert "clean 80.0%; soup 80.0%; soup_flipped 80.0%" in targets
+    assert ("(the network, no armature) | clean 80.0%; soup 80.0%; soup_flipped 80.0% | **missed** |"
+            in targets)
+    assert "(from the armature) | clean 95.0%; soup 95.0%; soup_flipped 95.0% | met |" in targets
 
 
 def test_segmentation_goes_on_with_the_other_method_when_one_has_no_checkpoint(tmp_path):
@@ -410,8 +412,9 @@ def test_segmentation_goes_on_with_the_other_method_when_one_has_no_checkpoint(t
         ]
     )
     rows = [json.loads(line) for line in (out / "segmentation.jsonl").read_text().splitlines()]
-    # ours has no checkpoint and is dropped; the no-cage net is still measured on every variant
-    expected = [("nocage", variant) for variant in sorted(measure.SEG_VARIANTS)]
+    # ours has no checkpoint and is dropped; the no-cage net, and the armature (which needs none on a
+    # humanoid), are still measured on every variant
+    expected = [(m, variant) for m in ("armature", "nocage") for variant in sorted(measure.SEG_VARIANTS)]
     assert sorted((r["method"], r["variant"]) for r in rows) == expected
 
 

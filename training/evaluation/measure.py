@@ -40,7 +40,7 @@ SKIN_METHODS = (
     "nocage",
     "bbw",
 )
-SEG_METHODS = ("ours", "nocage")
+SEG_METHODS = ("ours", "armature", "nocage")
 SEG_VARIANTS = ("clean", "soup", "soup_flipped")  # the paper's souped test set flips half the faces
 JITTER_SIGMA = 0.002  # unit-box units
 METHOD_LABELS = {
@@ -53,6 +53,7 @@ METHOD_LABELS = {
     "bone_heat": "Automatic Weights, as given",
     "bone_heat_merged": "Automatic Weights after Merge by Distance",
     "nearest_bone": "Nearest bone",
+    "armature": "Cage Skin from the armature (bone heat, skeleton rules)",
     "nocage": "DiffusionNet without cage",
     "bbw": "BBW (libigl + TetGen)",
 }
@@ -353,7 +354,15 @@ def evaluate_segmentation(characters, split, args):
                     "n_faces": int(len(mesh.faces)),
                 }
                 try:
-                    if method == "ours":
+                    if method == "armature":
+                        skeleton, _ = character.skeleton(deform_only=True)
+                        _, info = segment(
+                            mesh.vertices, mesh.faces, skeleton=skeleton, part_ids=mesh.part_ids,
+                            checkpoint=args.seg_checkpoint, return_info=True, **args.seg_options,
+                        )
+                        faces = predicted_face_labels(mesh.faces, info["vertex_logits"])
+                        row["fell_back"] = info.get("armature")
+                    elif method == "ours":
                         _, info = segment(
                             mesh.vertices,
                             mesh.faces,

@@ -269,17 +269,20 @@ def targets_section(skin_rows, seg_rows):
             + ("; ".join(f"{v} {_fmt(x, percent=True)}" for v, x in measured.items()) or "-")
             + f" | {verdict(ok)} |"
         )
-    accuracy = {
-        v: _mean([r["accuracy"] for r in seg_rows if r["variant"] == v and r["method"] == "ours"])
-        for v in SEG_VARIANTS
-    }
-    measured = {v: x for v, x in accuracy.items() if not math.isnan(x)}
-    ok = None if not measured else all(x >= 0.90 for x in measured.values())
-    lines.append(
-        "| segmentation accuracy >= 90% on clean and souped humanoids | "
-        + ("; ".join(f"{v} {_fmt(x, percent=True)}%" for v, x in measured.items()) or "-")
-        + f" | {verdict(ok)} |"
-    )
+    for method, what in (("ours", "the network, no armature"), ("armature", "from the armature")):
+        accuracy = {
+            v: _mean([r["accuracy"] for r in seg_rows if r["variant"] == v and r["method"] == method])
+            for v in SEG_VARIANTS
+        }
+        measured = {v: x for v, x in accuracy.items() if not math.isnan(x)}
+        if method != "ours" and not measured:
+            continue
+        ok = None if not measured else all(x >= 0.90 for x in measured.values())
+        lines.append(
+            f"| segmentation accuracy >= 90% on clean and souped humanoids ({what}) | "
+            + ("; ".join(f"{v} {_fmt(x, percent=True)}%" for v, x in measured.items()) or "-")
+            + f" | {verdict(ok)} |"
+        )
     return "\n".join(lines)
 
 
