@@ -7,7 +7,8 @@ Public API (stable; see DESIGN.md):
     CageBinding(mesh_vertices, cage_vertices, cage_faces).to_mesh(cage_values)
     Skeleton(names, heads, tails, parents)
     skin_weights(vertices, faces, skeleton, **options) -> (n, B) float32 (bone heat or the network)
-    segment(vertices, faces, **options) -> (n,) int, labels in SEGMENT_LABELS
+    segment(vertices, faces, **options) -> (n,) int, labels in SEGMENT_LABELS (skeleton=: from it)
+    humanoid_labels(bone_names, heads, parents, vertices, weights) -> HumanoidLabels
 """
 
 from importlib import import_module
