@@ -64,6 +64,7 @@ def main(button):
         "engine_before": engine_before,
         "cage_faces": scene.cagenet_skin.cage_faces,
         "method": scene.cagenet_skin.method,
+        "segment_by": scene.cagenet_skin.segment_by,
     }
     if button == "skin":
         press_skin_then_preview(armature, meshes, pose, result)

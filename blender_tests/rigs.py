@@ -22,6 +22,22 @@ CHARACTER_BONES = {
     "shin.R": ((-0.1, 0.0, 0.5), (-0.1, 0.0, 0.05), "thigh.R", True),
 }
 DEFORM_BONES = [name for name, (_, _, _, deform) in CHARACTER_BONES.items() if deform]
+# The character with hands and feet: every one of the 8 segmentation labels has a bone (Segment By
+# Armature); the shins end at the ankles, the feet point forward (-Y) to the soles.
+HUMANOID_BONES = {
+    **CHARACTER_BONES,
+    "hand.L": ((0.9, 0.0, 1.5), (1.0, 0.0, 1.5), "lower_arm.L", True),
+    "hand.R": ((-0.9, 0.0, 1.5), (-1.0, 0.0, 1.5), "lower_arm.R", True),
+    "shin.L": ((0.1, 0.0, 0.5), (0.1, 0.0, 0.1), "thigh.L", True),
+    "shin.R": ((-0.1, 0.0, 0.5), (-0.1, 0.0, 0.1), "thigh.R", True),
+    "foot.L": ((0.1, 0.0, 0.1), (0.1, -0.1, 0.0), "shin.L", True),
+    "foot.R": ((-0.1, 0.0, 0.1), (-0.1, -0.1, 0.0), "shin.R", True),
+}
+# Two bones in a chain up a tube: an armature, but not a humanoid one (no arms, no legs, no head).
+TWO_BONE_CHAIN = {
+    "Bone": ((0.0, 0.0, 0.1), (0.0, 0.0, 0.5), None, True),
+    "Bone.001": ((0.0, 0.0, 0.5), (0.0, 0.0, 0.9), "Bone", True),
+}
 # IK pole targets as importers leave them (Deform on), 1 in front of the knees: outside the character's
 # box grown by 10% (the sword reaches 0.62 forward), one hanging from a thigh, one from the control bone.
 POLE_TARGETS = {

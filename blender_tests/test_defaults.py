@@ -4,7 +4,8 @@ Each run is a new process (default_session.py) that registers the add-on and pre
 `invoke` (as the panel does; in background mode it runs synchronously) with nothing of the engine loaded
 yet, so a reach into an engine submodule that only another test happened to load fails here. The
 checkpoints are the untrained test ones (conftest.py), whose recorded cage budget is what Cage Faces 0
-picks for Segment and Show Cage; Skin's default method, bone heat, reads no checkpoint.
+picks for Show Cage; Skin's default method, bone heat, and Segment's, the humanoid armature, read no
+checkpoint.
 """
 
 import json
@@ -47,6 +48,8 @@ def test_each_button_at_its_defaults_in_a_fresh_session(checkpoints, button):
         assert result["preview_start"] == result["preview_stop"] == ["FINISHED"]
         assert result["preview_moves"] > 0.05 and result["pose_back"]
     elif button == "segment":
+        # the meshes name their armature (the sword's bone parent), a humanoid: Segment By Armature uses it
+        assert result["segment_by"] == "ARMATURE" and "from armature 'Rig' in" in output, output
         assert result["labelled"]
     else:
         assert 0 < result["cage_faces_made"] <= 2 * 2000 and result["encloses"]  # the test budget, 2000

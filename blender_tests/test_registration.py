@@ -43,7 +43,7 @@ def test_unregister_removes_everything_and_register_restores_it():
 def test_every_setting_and_operator_has_a_tooltip():
     settings = properties.CAGENET_PG_settings.bl_rna.properties
     names = [p.identifier for p in settings if p.identifier not in ("rna_type", "name")]
-    assert len(names) == 10
+    assert len(names) == 11
     for name in names:
         assert len(settings[name].description) > 20, name
     for cls in (*operators.CLASSES, preview.CAGENET_OT_preview):
@@ -72,6 +72,10 @@ def test_defaults_match_the_paper_the_engine_and_game_engines():
     assert tuple(identifier for identifier, _, _ in properties.SKIN_METHODS) == cagenet_engine.SKIN_METHODS
     method = properties.CAGENET_PG_settings.bl_rna.properties["method"]
     assert tuple(item.identifier for item in method.enum_items) == cagenet_engine.SKIN_METHODS
+    # Segment from a humanoid armature unless told to use the network
+    segment_by = properties.CAGENET_PG_settings.bl_rna.properties["segment_by"]
+    assert [item.identifier for item in segment_by.enum_items] == ["ARMATURE", "NETWORK"]
+    assert defaults.segment_by == "ARMATURE"
     for name in properties.CAGENET_PG_settings.__annotations__:
         expected = getattr(defaults, name)
         if isinstance(expected, float):  # FloatProperty stores float32

@@ -11,7 +11,8 @@ the user's pose, action, frame and Pose Position are exactly as they were. Every
 computes everything, before the first write to the scene, so a failure, or a progress callback that
 raises (`Cancelled`), leaves the scene as it was. Problems the user must fix raise `CageSkinError` with a
 message that says what is wrong and what to do; engine errors (bad geometry, no trained checkpoint, an
-armature in another frame than its mesh) pass through unchanged.
+armature in another frame than its mesh) pass through unchanged. Segment does not fail on an armature it
+cannot label from (not humanoid, no deform bones, in another frame): the network segments, with a warning.
 """
 
 import time
@@ -50,6 +51,7 @@ ENGINE_STAGE_LABELS = {
     "network": "network",
     "mapping": "mapping to the mesh",
     "heat": "bone heat",
+    "labels": "labelling the parts",
     "postprocess": "post-processing",
 }
 
@@ -79,8 +81,8 @@ class RunReport:
     n_bones : int
         Bones skinned (0 for Segment and Show Cage).
     method : str
-        The method the engine skinned by, one of cagenet_engine.SKIN_METHODS ("" for Segment and Show
-        Cage).
+        The method the engine ran by: for Skin one of cagenet_engine.SKIN_METHODS, for Segment "armature"
+        (labels from the humanoid armature) or "network"; "" for Show Cage.
     seconds : float
         Wall time of the whole run.
     stage_seconds : dict of str -> float
@@ -231,6 +233,31 @@ def check_meshes(meshes, report):
     if n_vertices > SLOW_VERTEX_COUNT:
         report.warnings.append(f"{n_vertices:,} vertices: this can take several minutes")
     return usable
+
+
+def segment_armature(armature, meshes):
+    """The armature Segment labels `meshes` from, or None (the network segments them then).
+
+    `armature` (the active or the one selected armature) when given; else the one armature the meshes
+    are deformed by (Armature modifiers) or moved by (`posing_armatures`: parents at any depth, bone
+    parents, constraint targets). Meshes that name several different armatures, or none, give None.
+
+    Parameters
+    ----------
+    armature : bpy.types.Object of type ARMATURE or None
+    meshes : list of bpy.types.Object of type MESH
+
+    Returns
+    -------
+    bpy.types.Object of type ARMATURE or None
+    """
+    if armature is not None:
+        return armature
+    deforming = [
+        m.object for o in meshes for m in o.modifiers if m.type == "ARMATURE" and m.object is not None
+    ]
+    named = list(dict.fromkeys([*deforming, *posing_armatures(meshes)]))
+    return named[0] if len(named) == 1 else None
 
 
 def posing_armatures(objects):
@@ -627,24 +654,39 @@ def skin(armature, meshes, settings, progress=None):
     return run.write(progress)
 
 
+def armature_not_used(name, reason):
+    """The warning of a Segment run that had an armature but segmented by the network, and why."""
+    return f"Armature '{name}' not used, so the network segmented the meshes: {reason}"
+
+
 class SegmentRun:
     """One Segment run between its three steps; made by `prepare_segment` (see SkinRun).
 
     Attributes
     ----------
     merged : scene_io.MergedMesh
+    armature_name : str or None
+        The armature whose rest-pose skeleton was read (the labels come from it when it is humanoid and in
+        the meshes' frame); None: the network segments.
+    bones : tuple (names: list of B str, heads: (B, 3) float64, tails: (B, 3) float64, parents: (B,)
+        int64) or None
+        That skeleton, world space, as scene_io.armature_skeleton reads it.
     logits : (n, L) float32 or None
-        Per-vertex label logits, set by `compute`.
+        Per-vertex label logits (one-hot from the armature), set by `compute`.
     report : RunReport
     """
 
-    def __init__(self, meshes, settings, report, progress):
+    def __init__(self, meshes, settings, report, progress, armature=None, bones=None):
         self.settings, self.report = settings, report
         self.start = time.perf_counter()
         self.clock = _StageClock(progress)
         self.clock("reading meshes", 0.0)
-        with rest_position(posing_armatures(meshes)):
+        self.armature_name = None if armature is None else armature.name
+        self.bones = None
+        with rest_position([*([] if armature is None else [armature]), *posing_armatures(meshes)]):
             self.merged = scene_io.merge_objects(meshes)
+            if armature is not None:
+                self.bones = scene_io.armature_skeleton(armature, bones)
         self.clock("loading engine", 0.0)
         load_engine()
         self.logits = None
@@ -655,16 +697,21 @@ class SegmentRun:
 
         self.clock.forward = progress
         merged = self.merged
+        skeleton = self._skeleton() if self.bones is not None else None
         with engine_warnings(self.report):
             _, info = cagenet_engine.segment(
                 merged.vertices,
                 merged.faces,
+                skeleton=skeleton,
                 part_ids=merged.part_ids,
                 cage_faces=self.settings.cage_faces or None,
                 progress=self.clock,
                 checkpoint=self.settings.seg_checkpoint,
                 return_info=True,
             )
+        self.report.method = info["method"]
+        if info.get("armature"):
+            self.report.warnings.append(armature_not_used(self.armature_name, info["armature"]))
         logits = np.asarray(info["vertex_logits"], dtype=np.float32)
         n_labels = len(cagenet_engine.SEGMENT_LABELS)
         if logits.shape != (len(merged.vertices), n_labels) or not np.isfinite(logits).all():
@@ -673,6 +720,29 @@ class SegmentRun:
                 f"{(len(merged.vertices), n_labels)}) or non-finite values; nothing was written"
             )
         self.logits = logits
+
+    def _skeleton(self):
+        """The armature's skeleton without the bones outside the mesh (IK pole targets, controls, which
+        could join the limb chains), or None with a warning when it is in another frame than the mesh."""
+        import cagenet_engine
+
+        self.clock("checking bones", 0.0)
+        names, heads, tails, parents = self.bones
+        try:
+            skeleton = cagenet_engine.Skeleton(names, heads, tails, parents)
+            outside = cagenet_engine.bones_outside_mesh(self.merged.vertices, skeleton)
+        except ValueError as error:
+            self.report.warnings.append(armature_not_used(self.armature_name, str(error)))
+            return None
+        if not outside.any():
+            return skeleton
+        keep = ~outside
+        return cagenet_engine.Skeleton(
+            [n for n, k in zip(names, keep, strict=True) if k],
+            heads[keep],
+            tails[keep],
+            without_bones(parents, keep),
+        )
 
     def write(self, progress=None):
         """One coloured material per label and the face attribute on every mesh (main thread).
@@ -702,8 +772,19 @@ class SegmentRun:
         return _finish(self)
 
 
-def prepare_segment(meshes, settings, progress=None):
-    """Check the input and read the meshes in their rest pose (main thread); nothing is written.
+def prepare_segment(meshes, settings, progress=None, armature=None):
+    """Check the input and read the meshes (and the armature's skeleton) in the rest pose (main thread).
+
+    Nothing is written. With settings.segment_by "ARMATURE" and an armature, its deform bones (all bones
+    without settings.deform_only) are read as Skin reads them, and `compute` labels the meshes from them
+    when the skeleton is humanoid; an armature without such bones is reported and the network segments.
+
+    Parameters
+    ----------
+    meshes : list of bpy.types.Object of type MESH
+    settings : properties.SkinSettings
+    progress : callable(stage: str, fraction: float) or None
+    armature : bpy.types.Object of type ARMATURE or None (`segment_armature` picks it for a click)
 
     Returns
     -------
@@ -712,19 +793,29 @@ def prepare_segment(meshes, settings, progress=None):
     report = RunReport()
     check_writable(meshes)
     meshes = check_meshes(meshes, report)
-    return SegmentRun(meshes, settings, report, progress)
+    bones = None
+    if settings.segment_by != "ARMATURE":
+        armature = None
+    elif armature is not None:
+        bones = scene_io.skinned_bones(armature, settings.deform_only)
+        if not bones:
+            kind = "deform bones (Bone properties > Deform)" if settings.deform_only else "bones"
+            report.warnings.append(armature_not_used(armature.name, f"it has no {kind}"))
+            armature = None
+    return SegmentRun(meshes, settings, report, progress, armature, bones)
 
 
-def segment(meshes, settings, progress=None):
+def segment(meshes, settings, progress=None, armature=None):
     """Label every face of `meshes` with a body part: one coloured material per label and a face attribute.
 
-    Meshes moved by a posed armature are read in its rest pose.
+    The labels come from `armature` when settings.segment_by is "ARMATURE" and it is humanoid, else from
+    the network (see `prepare_segment`). Meshes and bones are read in the rest pose.
 
     Returns
     -------
     RunReport
     """
-    run = prepare_segment(meshes, settings, progress)
+    run = prepare_segment(meshes, settings, progress, armature)
     run.compute(progress)
     return run.write(progress)
 

@@ -340,29 +340,41 @@ class CAGENET_OT_skin(EngineOperator, bpy.types.Operator):
 
 
 class CAGENET_OT_segment(EngineOperator, bpy.types.Operator):
-    """Segment: a body-part label on every face.
+    """Segment: a body-part label on every face, from the character's armature or by the network.
 
-    The meshes are read in world space (their object transforms, and an armature's, applied; posed
-    armatures in their rest pose), and a network with positions among its inputs takes world +Z as up.
+    The armature is the active or the one selected armature, else the one the meshes are deformed by or
+    parented to (`core.segment_armature`). With Segment By Armature (the default) and a humanoid armature
+    the labels come from it: bone heat on the mesh, each bone labelled by its place in the skeleton, no
+    network. Otherwise (no armature, not humanoid, in another frame than the meshes, or Segment By
+    Network) the segmentation network runs on the cage. The meshes and bones are read in world space
+    (object transforms applied; posed armatures in their rest pose), with world +Z as up, for the
+    skeleton rules and for a network with positions among its inputs alike.
     """
 
     bl_idname = "object.cagenet_segment"
     bl_label = "Segment"
     bl_description = (
         "Label every face of the selected meshes with a body part: a coloured material per part and a "
-        "'cagenet_segment' face attribute (Esc cancels). Up is world +Z, object transforms applied: "
+        "'cagenet_segment' face attribute (Esc cancels). From the character's armature when it is "
+        "humanoid (Segment By Armature), else by the network. Up is world +Z, object transforms applied: "
         "the character should stand along it, as Blender's importers leave it"
     )
     bl_options = {"REGISTER", "UNDO"}
     title = "Segment"
 
     def prepare(self, context, settings, progress):
-        _, meshes = core.resolve_targets(context.active_object, context.selected_objects, need_armature=False)
-        return core.prepare_segment(meshes, settings, progress)
+        armature, meshes = core.resolve_targets(
+            context.active_object, context.selected_objects, need_armature=False
+        )
+        armature = core.segment_armature(armature, meshes)
+        return core.prepare_segment(meshes, settings, progress, armature=armature)
 
     def summarise(self, prepared, report):
+        source = (
+            f"from armature '{prepared.armature_name}'" if report.method == "armature" else "by the network"
+        )
         return (
-            f"Segmented {len(report.objects)} objects ({report.n_vertices:,} vertices) "
+            f"Segmented {len(report.objects)} objects ({report.n_vertices:,} vertices) {source} "
             f"in {report.seconds:.1f} s"
         )
 
@@ -373,8 +385,8 @@ class CAGENET_OT_show_cage(bpy.types.Operator):
     bl_idname = "object.cagenet_show_cage"
     bl_label = "Show Cage"
     bl_description = (
-        "Show the cage that Segment, and Skin with Method Network, run on, for the selected meshes, as a "
-        "wireframe object"
+        "Show the cage that Segment by the network, and Skin with Method Network, run on, for the selected "
+        "meshes, as a wireframe object"
     )
     bl_options = {"REGISTER", "UNDO"}
 

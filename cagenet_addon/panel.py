@@ -6,7 +6,7 @@ from .preview import is_previewing, preview_armature
 
 
 class CAGENET_PT_cage_skin(bpy.types.Panel):
-    """Skin, Segment, Preview and Show Cage, with the settings of Skin below them."""
+    """Skin, Segment, Preview and Show Cage, with the settings of Skin, Segment and the cage below them."""
 
     bl_label = "Cage Skin"
     bl_idname = "CAGENET_PT_cage_skin"
@@ -40,6 +40,7 @@ class CAGENET_PT_cage_skin(bpy.types.Panel):
         settings.prop(props, "deform_only")
         settings.prop(props, "keep_locked")
         settings.prop(props, "write_mode")
+        layout.prop(props, "segment_by")
         cage = layout.column(heading="Cage")
         cage.prop(props, "cage_faces")
         cage.prop(props, "eps")

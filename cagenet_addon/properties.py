@@ -42,6 +42,22 @@ SKIN_METHODS = (
     ),
 )
 
+# Where Segment's labels come from (core.prepare_segment).
+SEGMENT_BY = (
+    (
+        "ARMATURE",
+        "Armature",
+        "Labels from the character's humanoid armature: bone heat on the mesh, each bone labelled by its "
+        "place in the skeleton (sides, limb chains, head); no network. The network when there is no "
+        "armature or it is not humanoid (two arms, two legs, a head above them, up along world +Z)",
+    ),
+    (
+        "NETWORK",
+        "Network",
+        "The segmentation network on a cage around the mesh (Cage Faces), whatever armature there is",
+    ),
+)
+
 
 @dataclass(frozen=True)
 class SkinSettings:
@@ -52,9 +68,12 @@ class SkinSettings:
     method : str
         How Skin computes the weights, one of cagenet_engine.SKIN_METHODS: "heat" (bone heat on the
         welded, re-oriented mesh; no cage) or "network" (the network on the cage; see SKIN_METHODS).
+    segment_by : str
+        Where Segment's labels come from: "ARMATURE" (the humanoid armature; the network when there is
+        none or it is not humanoid) or "NETWORK" (see SEGMENT_BY).
     cage_faces : int
-        Face budget of the simplified cage (Segment, Show Cage, and Skin with "network"); 0 uses the
-        budget the network was trained with.
+        Face budget of the simplified cage (Segment by the network, Show Cage, and Skin with "network");
+        0 uses the budget the network was trained with.
     eps : float
         Cage offset in unit-box units (paper: 0.01), for Show Cage and Skin with "network".
     max_influences : int
@@ -78,6 +97,7 @@ class SkinSettings:
 
     # cagenet_engine.DEFAULT_SKIN_METHOD, written out like the two below
     method: str = "heat"
+    segment_by: str = "ARMATURE"
     cage_faces: int = 0
     eps: float = 0.01
     # cagenet_engine.RIGGING_MAX_INFLUENCES and RIGGING_PRUNE_THRESHOLD, written out because reading them
@@ -102,12 +122,18 @@ class CAGENET_PG_settings(bpy.types.PropertyGroup):
         items=SKIN_METHODS,
         default=SkinSettings.method,
     )
+    segment_by: EnumProperty(
+        name="Segment By",
+        description="Where Segment's body-part labels come from",
+        items=SEGMENT_BY,
+        default=SkinSettings.segment_by,
+    )
     cage_faces: IntProperty(
         name="Cage Faces",
-        description="Face budget of the cage the networks run on (Segment, and Skin with Method "
-        "Network) and Show Cage shows; 0 uses the budget the network was trained with (the shipped one: "
-        "3000; the paper uses 12000). The cage grows up to twice this when it does not enclose the mesh. "
-        "Fewer faces: faster, coarser weights",
+        description="Face budget of the cage the networks run on (Segment by the network, and Skin with "
+        "Method Network) and Show Cage shows; 0 uses the budget the network was trained with (the "
+        "shipped one: 3000; the paper uses 12000). The cage grows up to twice this when it does not "
+        "enclose the mesh. Fewer faces: faster, coarser weights",
         default=SkinSettings.cage_faces,
         min=0,
         max=48000,
@@ -223,6 +249,7 @@ def settings_from_context(context):
     skin_checkpoint, seg_checkpoint = checkpoint_paths(context)
     return SkinSettings(
         method=props.method,
+        segment_by=props.segment_by,
         cage_faces=props.cage_faces,
         eps=props.eps,
         max_influences=props.max_influences,
