@@ -49,8 +49,8 @@ from .skeleton import Skeleton
 HEAT_SCALE = 4.0
 # Bumped whenever the weights this module computes change, so that stored heat weights (training's
 # `.heat.npy` beside each sample) are recomputed: 2 = with the visibility rule, 3 = soups welded
-# along matching edges first.
-HEAT_VERSION = 3
+# along matching edges first, 4 = one-sided visibility.
+HEAT_VERSION = 4
 # Vertices closer than this fraction of the mesh's longest side are one vertex (Blender's Merge by
 # Distance default, 1e-4 m, is 5e-5 of a 2 m character).
 WELD_FRACTION = 1e-5
@@ -77,6 +77,8 @@ _CHUNK = 4096  # vertices per block of the (n, B, 3) distance computation
 _BONE_BLOCK = 16  # bones per block of the solve
 # Pieces with fewer faces never hide a bone from their vertices (a soup's lone triangles, small bits).
 VISIBILITY_MIN_FACES = 8
+# Faces a visibility ray may pass out through before it is taken as seeing its bone.
+_MAX_CROSSINGS = 16
 
 
 def _weld(V: np.ndarray, F: np.ndarray, radius: float, part_ids) -> np.ndarray:
@@ -315,10 +317,11 @@ def _nearest_bones(points, normals, skeleton: Skeleton) -> tuple[np.ndarray, np.
 
 
 def _hidden_from_nearest_bone(V: np.ndarray, F: np.ndarray, skeleton: Skeleton, ties: np.ndarray):
-    """(n,) bool: vertices whose segment to the closest point of their nearest bone crosses a face of
-    their own welded piece (pieces of at least VISIBILITY_MIN_FACES faces; other pieces never hide).
-    As Blender's bone heat, but tested against the vertex's own piece only: a shell over a body (armour,
-    clothes) still sees the bone through the body under it."""
+    """(n,) bool: vertices whose segment to the closest point of their nearest bone enters their own welded
+    piece through a face that looks at them (pieces of at least VISIBILITY_MIN_FACES faces; other pieces
+    never hide). As Blender's bone heat, which counts only faces whose normal is against the ray, but
+    tested against the vertex's own piece only: a shell over a body (armour, clothes) still sees the bone
+    through the body under it. The pieces are oriented (`_orient`) before this."""
     import igl
 
     n = len(V)
@@ -348,11 +351,40 @@ def _hidden_from_nearest_bone(V: np.ndarray, F: np.ndarray, skeleton: Skeleton, 
         direction = ray / np.maximum(length, 1e-300)[:, None]
         tree = igl.AABB()
         tree.init(V, faces)
-        hit, distance, _ = tree.intersect_ray_first(
-            V, faces, np.ascontiguousarray(start), np.ascontiguousarray(direction), float(length.max()) + 1.0
-        )
-        hidden[vertices] = (hit >= 0) & (distance < length)
+        hidden[vertices] = _meets_a_facing_face(tree, V, faces, start, direction, length)
     return hidden
+
+
+def _meets_a_facing_face(tree, V, faces, start, direction, length) -> np.ndarray:
+    """(k,) bool: whether each ray (unit `direction`) meets, before `length`, a face whose normal is against
+    it (Blender's `bvh_callback`: dot(n, ray) < -1e-5); faces the ray leaves through do not stop it.
+
+    The first hit of every ray is found, and rays whose hit does not count go on from just past it."""
+    unit = np.cross(V[faces[:, 1]] - V[faces[:, 0]], V[faces[:, 2]] - V[faces[:, 0]])
+    unit /= np.maximum(np.linalg.norm(unit, axis=1), 1e-300)[:, None]
+    met = np.zeros(len(start), bool)
+    active = np.arange(len(start))
+    origin = np.array(start, np.float64)
+    remaining = np.array(length, np.float64)
+    nudge = 1e-7 * max(float(np.ptp(V, axis=0).max()), 1e-300)
+    for _ in range(_MAX_CROSSINGS):
+        if not active.size:
+            break
+        hit, distance, _ = tree.intersect_ray_first(
+            V, faces, np.ascontiguousarray(origin[active]), np.ascontiguousarray(direction[active]),
+            float(remaining[active].max()) + 1.0,
+        )
+        within = (hit >= 0) & (distance < remaining[active])
+        against = np.zeros(len(active), bool)
+        against[within] = np.einsum("ij,ij->i", unit[hit[within]], direction[active[within]]) < -1e-5
+        met[active[against]] = True
+        onward = within & ~against
+        step = distance[onward] + nudge
+        moved = active[onward]
+        origin[moved] += step[:, None] * direction[moved]
+        remaining[moved] -= step
+        active = moved
+    return met
 
 
 def cut_small_weights(weights) -> np.ndarray:

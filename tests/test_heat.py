@@ -168,16 +168,39 @@ def test_bad_options_are_refused(mesh, arguments, message):
         call(V, F, make_skeleton(), **arguments)
 
 
-def test_a_vertex_whose_own_piece_hides_its_nearest_bone_gets_no_heat_source():
-    from wild_meshes import box
+def _torus(major=1.0, minor=0.25, n_around=48, n_tube=16):
+    """A closed torus around +Z, outward normals: (V, F)."""
+    u, v = np.meshgrid(np.arange(n_around) * 2 * np.pi / n_around, np.arange(n_tube) * 2 * np.pi / n_tube,
+                       indexing="ij")
+    V = np.stack([(major + minor * np.cos(v)) * np.cos(u), (major + minor * np.cos(v)) * np.sin(u),
+                  minor * np.sin(v)], axis=-1).reshape(-1, 3)
+    i, j = np.meshgrid(np.arange(n_around), np.arange(n_tube), indexing="ij")
+    a, b = i * n_tube + j, ((i + 1) % n_around) * n_tube + j
+    c, d = ((i + 1) % n_around) * n_tube + (j + 1) % n_tube, i * n_tube + (j + 1) % n_tube
+    F = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
+    return V, F
 
-    # a closed plate with a bone just above it: the plate's lower face sees that bone only through the
-    # plate itself, so its vertices get no heat source there and take their weight from the upper face
-    V, F = box((0, 0, 0), (1.0, 1.0, 0.1))
-    skeleton = Skeleton(["above", "far"], [[-0.4, 0, 0.2], [3, 0, -3]], [[0.4, 0, 0.2], [3, 0, -2]], [-1, -1])
+
+def test_a_vertex_whose_own_piece_hides_its_nearest_bone_gets_no_heat_source():
+    # a torus with a bone inside its tube at +x: the far side's vertices see that bone only by entering
+    # the tube at +x from outside, so they get no heat source and take their weight from their neighbours
+    V, F = _torus()
+    heads, tails = [[1.0, -0.1, 0.0], [0.0, 0.0, 6.0]], [[1.0, 0.1, 0.0], [0.0, 0.0, 7.0]]
+    skeleton = Skeleton(["tube", "far"], heads, tails, [-1, -1])
     weights, info = bone_heat_weights(V, F, skeleton, return_info=True)
-    lower = V[:, 2] < 0
-    assert info["hidden_vertices"] == lower.sum() > 0
-    assert weights[:, 0].min() > 0.9  # still all on the bone above, through the upper face
+    assert info["hidden_vertices"] > 0.2 * len(V)
+    hidden_side = weights[V[:, 0] < -0.5]
+    assert weights[:, 0].min() > 0.9 and hidden_side[:, 0].min() > 0.9  # all on the tube's bone still
     _, plain = bone_heat_weights(V, F, skeleton, visibility=False, return_info=True)
     assert plain["hidden_vertices"] == 0
+
+
+def test_a_ray_that_only_leaves_its_piece_does_not_hide_the_bone():
+    """Blender counts only faces whose normal is against the ray: the lower face of a plate sees a bone
+    just above it through the plate (its ray leaves through the upper face)."""
+    from wild_meshes import box
+
+    V, F = box((0, 0, 0), (1.0, 1.0, 0.1))
+    skeleton = Skeleton(["above", "far"], [[-0.4, 0, 0.2], [3, 0, -3]], [[0.4, 0, 0.2], [3, 0, -2]], [-1, -1])
+    _, info = bone_heat_weights(V, F, skeleton, return_info=True)
+    assert info["hidden_vertices"] == 0
