@@ -12,8 +12,8 @@ heat to flow along, a flipped face turns its distance upside down, and it report
 vertices unweighted. Here:
 
 - vertices closer than WELD_FRACTION are one vertex (never across two parts); when that leaves most faces
-  on their own (a soup whose copies of a vertex have drifted apart), copies up to SOUP_WELD_FRACTION apart
-  are joined, nearest first, never two corners of one face;
+  on their own (a soup whose copies of a vertex have drifted apart), faces are joined along matching edges,
+  then copies up to SOUP_WELD_FRACTION apart, nearest first, never two corners of one face;
 - faces are oriented consistently over every welded piece, and each piece is turned so that its normals
   point away from the skeleton on average, whatever way the file had them: a flipped face reads like its
   neighbours, and a piece modelled inside out reads like the rest (on the validation characters this
@@ -22,9 +22,12 @@ vertices unweighted. Here:
   between the vertex normal and the direction from the bone, which keeps a bone from reaching through
   to the far side of a thin part;
 - a vertex whose own piece stands between it and its nearest bone gets no heat source, as in Blender,
-  whose bone heat casts that ray against the whole mesh; against the whole mesh an armour shell or a
-  shirt cannot see the bone through the body under it (test Alien 0.042 to 0.389), against the vertex's
-  own piece the 34 validation characters go from 0.597 to 0.587 (flipped soups 0.564 to 0.555);
+  whose bone heat casts that ray against the whole mesh and counts only faces whose normal is against
+  the ray (the ray enters the surface there); against the whole mesh an armour shell or a shirt cannot
+  see the bone through the body under it (test Alien 0.042 to 0.389), against the vertex's own piece the
+  34 validation characters go from 0.597 to 0.587 (flipped soups 0.564 to 0.555, both sides counted);
+  counting one side only leaves clean validation at 0.586 and takes it from 0.582 to 0.573 with Rigid
+  Parts, jittered soups from 0.591 to 0.588 (test clean 0.207 to 0.193);
 - every vertex gets a weight: one in no usable face follows its nearest bone, and a row the small-weight
   cut would empty keeps its uncut heat.
 
@@ -426,8 +429,7 @@ def bone_heat_weights(
         The constant of H = heat_scale / d^2: larger is closer to the nearest bone, smaller smoother.
     visibility : bool
         A vertex whose own piece hides its nearest bone gets no heat source (its weight diffuses from
-        its neighbours): `_hidden_from_nearest_bone`. Not on a soup welded again from drifted copies
-        (validation's jittered soups: 0.602 with it, 0.601 without).
+        its neighbours): `_hidden_from_nearest_bone`.
     return_info : bool
         Also return {"weld_fraction", "welded_vertices", "welded_faces", "loose_vertices",
         "hidden_vertices"}.
@@ -461,9 +463,9 @@ def bone_heat_weights(
         mass = np.clip(mass, 0.0, None)
         nearest, ties = _nearest_bones(Vu, _vertex_normals(Vu, Fu), skeleton)
         heat = mass * heat_scale / np.maximum(nearest, _DISTANCE_FLOOR * extent) ** 2
-        # a soup welded again from drifted copies has no surface exact enough to hide anything behind
-        test = visibility and fraction == WELD_FRACTION
-        hidden = _hidden_from_nearest_bone(Vu, Fu, skeleton, ties) if test else np.zeros(len(Vu), bool)
+        # on soups welded again from drifted copies too (validation's jittered soups 0.591 -> 0.588 once
+        # only faces against the ray count; with both sides counted it had cost there)
+        hidden = _hidden_from_nearest_bone(Vu, Fu, skeleton, ties) if visibility else np.zeros(len(Vu), bool)
         heat[hidden] = 0.0  # no heat source where the piece itself stands between vertex and bone
         ridge = 1e-12 * max(float(heat.mean()), 1e-300)  # keeps rows of area-less vertices solvable
         solve = scipy.sparse.linalg.splu((stiffness + scipy.sparse.diags(heat + ridge)).tocsc()).solve
