@@ -433,3 +433,21 @@ def test_targets_judge_l1_on_every_variant_and_raw_f1_at_85():
     over = tables.targets_section([row("clean", 0.2, 0.86), row("soup", 0.26, 0.84)], [])
     assert "| L1 <= 0.25 on clean and every wild variant | clean 0.200; soup 0.260 | **missed** |" in over
     assert "| F1 >= 85 (raw weights) | clean 86.0; soup 84.0 | **missed** |" in over
+
+
+def test_the_target_against_automatic_weights_counts_characters_not_the_mean():
+    """Lower mean L1 than Blender but lower on only 1 of 3 characters: missed (the issue asks for more than
+    half of them)."""
+    def row(character, method, l1):
+        return {"character": character, "variant": "clean", "method": method, "l1": l1, "f1": 0.9,
+                "precision": 0.9, "recall": 0.9, "lbs_mean": 0.01, "lbs_max": 0.1, "failed": False,
+                "unweighted_fraction": 0.0, "seconds": 0.0}
+
+    rows = [row("a", "ours", 0.01), row("b", "ours", 0.31), row("c", "ours", 0.31),
+            row("a", "bone_heat_merged", 0.30), row("b", "bone_heat_merged", 0.30),
+            row("c", "bone_heat_merged", 0.30)]
+    line = next(x for x in tables.targets_section(rows, []).splitlines() if "Automatic Weights" in x)
+    assert "ours lower on 1 of 3 (mean 0.210 vs 0.300) | **missed** |" in line
+    rows[1]["l1"] = 0.29
+    line = next(x for x in tables.targets_section(rows, []).splitlines() if "Automatic Weights" in x)
+    assert "ours lower on 2 of 3" in line and line.endswith("| met |")

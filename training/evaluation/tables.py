@@ -211,7 +211,6 @@ def targets_section(skin_rows, seg_rows):
     }
     mine = summarise(skin_rows, "ours", "clean", succeeded)
     heat = summarise(skin_rows, "bone_heat_merged", "clean", succeeded)
-    ok = None if not (mine["n"] and heat["n"]) else mine["l1"] < heat["l1"]
     wins = sum(
         1
         for c in succeeded
@@ -222,10 +221,12 @@ def targets_section(skin_rows, seg_rows):
         and h["method"] == "bone_heat_merged"
         and r["l1"] < h["l1"]
     )
+    # the "below bone heat on at least 8 of the 15": on more than half of the characters
+    ok = None if not (mine["n"] and heat["n"]) else 2 * wins > heat["n"]
     lines.append(
-        "| L1 below Automatic Weights (after Merge by Distance) where it succeeds | "
-        f"ours {_fmt(mine['l1'])} vs {_fmt(heat['l1'])} on {heat['n']} characters; "
-        f"ours lower on {wins} | {verdict(ok)} |"
+        "| L1 below Automatic Weights (after Merge by Distance) on more than half of the characters where "
+        f"it succeeds | ours lower on {wins} of {heat['n']} (mean {_fmt(mine['l1'])} vs {_fmt(heat['l1'])}) "
+        f"| {verdict(ok)} |"
     )
     clean = summarise(skin_rows, "ours", "clean")
     cells, oks = [], []
