@@ -7,7 +7,9 @@ Both methods run in the same process, side by side: "heat" (bone heat on the mes
 2026-12-18) and "network" (the cage, MVC and the network: the default before). `--subdivide N` splits
 every triangle into four N times first (`igl.upsample`: N = 3 gives 1.3M vertices) to measure the heat's
 time and peak memory on a film-sized mesh; 2026-12-18, heat alone, 1 thread: 56 s and 3.9 GiB peak RSS
-(before the visibility rule; with it, N = 2, 660K faces: 10.4 s, 1.0 GiB).
+(before the visibility rule; with it, N = 2, 660K faces: 10.4 s, 1.0 GiB). Counting only faces against
+the ray (a ray that leaves through a face goes on, up to 16 times) costs a little: N = 2, the same process,
+13.3 / 13.4 s against 10.6 / 12.0 s for the first hit alone (heat alone, 1 thread).
 
 The character is generated (capsule body parts with five three-jointed fingers per hand, eyes inside the
 head, open clothes tubes around the body: 59 parts, ~21K vertices) and rigged with 52 bones. Prints the
