@@ -1,11 +1,13 @@
-"""Bone heat on the mesh (`skin_weights`' default) against the network, on one subset's clean meshes.
+"""Bone heat on the mesh (`skin_weights`' default) against the network, on one subset's meshes.
 
 Scores L1 and F1 against the artists' weights for: the network's weights that `training/evaluate.py
-... --out DIR` stored (DIR/weights/*-clean-ours.npz, from before heat became the default), and
-`skin_weights` with method "heat" raw, with Rigid Parts, and with Rigid Parts and the add-on's clean-up.
-docs/RESULTS.md "Bone heat on the mesh" quotes its validation table.
+... --out DIR` stored (DIR/weights/*-clean-ours.npz, from before heat became the default; clean meshes
+only), and `skin_weights` with method "heat" raw, with Rigid Parts, and with Rigid Parts and the add-on's
+clean-up, on the clean meshes or on one wild variant of the evaluation (`--variant`, made as
+`training/evaluate.py` makes it, seed 0). docs/RESULTS.md "Bone heat on the mesh" quotes its tables.
 
     .venv/bin/python benchmarks/heat_validation.py --eval out/eval_val34 --subset validation
+    .venv/bin/python benchmarks/heat_validation.py --subset validation --variant soup_jitter
 """
 
 from __future__ import annotations
@@ -18,10 +20,13 @@ import numpy as np
 from cagenet_engine import RIGGING_MAX_INFLUENCES, RIGGING_PRUNE_THRESHOLD, metrics, skin_weights
 from training.data.character import load_character
 from training.evaluation.measure import (
+    VARIANTS,
     add_character_arguments,
     artist_target,
+    make_variant,
     print_mean_table,
     split_characters,
+    variant_rng,
 )
 from training.evaluation.store import stored_weights, weights_stem
 
@@ -39,24 +44,28 @@ def main(argv=None):
     )
     parser.add_argument("--eval", type=Path, help="an evaluate.py --out folder with the network's weights")
     add_character_arguments(parser)
+    parser.add_argument("--variant", default="clean", choices=VARIANTS, help="the meshes scored")
+    parser.add_argument("--seed", type=int, default=0, help="the variants' seed (evaluate.py's default)")
     args = parser.parse_args(argv)
     characters, _ = split_characters(args.cache, args.split, args.subset)
     table = {}
     for relative_path, cache_file in characters:
         character = load_character(cache_file)
         skeleton, target = artist_target(character)
+        mesh = make_variant(character, args.variant, variant_rng(relative_path, args.variant, args.seed))
+        target = target[mesh.source_vertex]
         row = {}
         stem = weights_stem(relative_path)
-        stored = {} if args.eval is None else stored_weights(args.eval, stem, "clean", ["ours"])
+        stored = {} if args.eval is None else stored_weights(args.eval, stem, args.variant, ["ours"])
         if "ours" in stored:
             row["network (stored)"] = metrics.skinning_metrics(stored["ours"], target)
         for name, options in HEAT_RUNS.items():
-            weights = skin_weights(character.vertices, character.faces, skeleton, **options)
+            weights = skin_weights(mesh.vertices, mesh.faces, skeleton, part_ids=mesh.part_ids, **options)
             row[name] = metrics.skinning_metrics(weights.astype(np.float64), target)
         print(relative_path, " ".join(f"{name}: {m['l1']:.3f}" for name, m in row.items()), flush=True)
         for name, found in row.items():
             table.setdefault(name, []).append((found["l1"], found["f1"]))
-    print_mean_table(args.subset, table)
+    print_mean_table(f"{args.subset}, {args.variant}", table)
 
 
 if __name__ == "__main__":
