@@ -181,15 +181,12 @@ def _matching_edge_joins(V: np.ndarray, F: np.ndarray, radius: float, part_ids) 
     pairs = cKDTree(middles).query_pairs(radius, output_type="ndarray").astype(np.int64).reshape(-1, 2)
     a, b = edges[pairs[:, 0]], edges[pairs[:, 1]]
 
-    def gap(i, j):
-        return np.linalg.norm(V[i] - V[j], axis=1)
-
-    straight = np.maximum(gap(a[:, 0], b[:, 0]), gap(a[:, 1], b[:, 1]))
-    crossed = np.maximum(gap(a[:, 0], b[:, 1]), gap(a[:, 1], b[:, 0]))
-    swap = gap(a[:, 0], b[:, 1]) + gap(a[:, 1], b[:, 0]) < gap(a[:, 0], b[:, 0]) + gap(a[:, 1], b[:, 1])
-    cost = np.where(swap, gap(a[:, 0], b[:, 1]) + gap(a[:, 1], b[:, 0]),
-                    gap(a[:, 0], b[:, 0]) + gap(a[:, 1], b[:, 1]))
-    keep = np.where(swap, crossed, straight) < radius
+    # the ends' distances paired straight (a0-b0, a1-b1) and crossed (a0-b1, a1-b0)
+    gap = {(i, j): np.linalg.norm(V[a[:, i]] - V[b[:, j]], axis=1) for i in (0, 1) for j in (0, 1)}
+    swap = gap[0, 1] + gap[1, 0] < gap[0, 0] + gap[1, 1]
+    cost = np.where(swap, gap[0, 1] + gap[1, 0], gap[0, 0] + gap[1, 1])
+    farther = np.where(swap, np.maximum(gap[0, 1], gap[1, 0]), np.maximum(gap[0, 0], gap[1, 1]))
+    keep = farther < radius
     if part_ids is not None:
         keep &= part_ids[a[:, 0]] == part_ids[b[:, 0]]
     pairs, a, b, swap, cost = pairs[keep], a[keep], b[keep], swap[keep], cost[keep]
