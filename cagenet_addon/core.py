@@ -353,6 +353,14 @@ def without_bones(parents, keep):
     return np.asarray(kept_parents, dtype=np.int64)
 
 
+def kept_skeleton(names, heads, tails, parents, keep):
+    """cagenet_engine.Skeleton of the bones `keep` (B,) bool marks, parents re-linked by `without_bones`."""
+    import cagenet_engine
+
+    kept_names = [n for n, k in zip(names, keep, strict=True) if k]
+    return cagenet_engine.Skeleton(kept_names, heads[keep], tails[keep], without_bones(parents, keep))
+
+
 def bones_outside_warning(names, deform_only):
     """The one warning naming the bones that lie outside the mesh and got no weight."""
     shown = ", ".join(f"'{name}'" for name in names[:8]) + (
@@ -506,12 +514,7 @@ class SkinRun:
                     [n for n, o in zip(self.names, outside, strict=True) if o], settings.deform_only
                 )
             )
-            skeleton = cagenet_engine.Skeleton(
-                [n for n, k in zip(self.names, keep, strict=True) if k],
-                self.heads[keep],
-                self.tails[keep],
-                without_bones(self.parents, keep),
-            )
+            skeleton = kept_skeleton(self.names, self.heads, self.tails, self.parents, keep)
         weights, info = self._engine_weights(skeleton, keep)
         self.weights = weights
         self.report.n_bones = skeleton.n_bones
@@ -526,12 +529,7 @@ class SkinRun:
             )
             if stuck.any():
                 rest = keep & ~locked
-                unlocked = cagenet_engine.Skeleton(
-                    [n for n, k in zip(self.names, rest, strict=True) if k],
-                    self.heads[rest],
-                    self.tails[rest],
-                    without_bones(self.parents, rest),
-                )
+                unlocked = kept_skeleton(self.names, self.heads, self.tails, self.parents, rest)
                 self.fill, _ = self._engine_weights(unlocked, rest)
 
     def _engine_weights(self, skeleton, columns):
@@ -734,15 +732,7 @@ class SegmentRun:
         except ValueError as error:
             self.report.warnings.append(armature_not_used(self.armature_name, str(error)))
             return None
-        if not outside.any():
-            return skeleton
-        keep = ~outside
-        return cagenet_engine.Skeleton(
-            [n for n, k in zip(names, keep, strict=True) if k],
-            heads[keep],
-            tails[keep],
-            without_bones(parents, keep),
-        )
+        return kept_skeleton(names, heads, tails, parents, ~outside) if outside.any() else skeleton
 
     def write(self, progress=None):
         """One coloured material per label and the face attribute on every mesh (main thread).

@@ -27,7 +27,7 @@ vertices unweighted. Here:
   see the bone through the body under it (test Alien 0.042 to 0.389), against the vertex's own piece the
   34 validation characters go from 0.597 to 0.587 (flipped soups 0.564 to 0.555, both sides counted);
   counting one side only leaves clean validation at 0.586 and takes it from 0.582 to 0.573 with Rigid
-  Parts, jittered soups from 0.591 to 0.588 (test clean 0.207 to 0.193);
+  Parts, jittered soups from 0.591 to 0.587 (test clean 0.207 to 0.193);
 - every vertex gets a weight: one in no usable face follows its nearest bone, and a row the small-weight
   cut would empty keeps its uncut heat.
 
@@ -460,7 +460,7 @@ def bone_heat_weights(
         mass = np.clip(mass, 0.0, None)
         nearest, ties = _nearest_bones(Vu, _vertex_normals(Vu, Fu), skeleton)
         heat = mass * heat_scale / np.maximum(nearest, _DISTANCE_FLOOR * extent) ** 2
-        # on soups welded again from drifted copies too (validation's jittered soups 0.591 -> 0.588 once
+        # on soups welded again from drifted copies too (validation's jittered soups 0.591 -> 0.587 once
         # only faces against the ray count; with both sides counted it had cost there)
         hidden = _hidden_from_nearest_bone(Vu, Fu, skeleton, ties) if visibility else np.zeros(len(Vu), bool)
         heat[hidden] = 0.0  # no heat source where the piece itself stands between vertex and bone

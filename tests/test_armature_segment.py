@@ -4,14 +4,9 @@
 import numpy as np
 import pytest
 from test_pipeline import FAST, make_skeleton
-from wild_meshes import humanoid, triangle_soup
+from wild_meshes import triangle_soup
 
 from cagenet_engine import SEGMENT_LABELS, Skeleton, segment
-
-
-@pytest.fixture(scope="module")
-def mesh():
-    return humanoid(0)
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,7 @@ wild forms of one mesh (soup, flipped faces, drifted copies, another scale)."""
 import numpy as np
 import pytest
 from test_pipeline import BONES, make_skeleton
-from wild_meshes import humanoid, triangle_soup, uv_sphere
+from wild_meshes import triangle_soup, uv_sphere
 
 from cagenet_engine import DEFAULT_SKIN_METHOD, SKIN_METHODS, bone_heat_weights, skin_weights
 from cagenet_engine.heat import (
@@ -17,11 +17,6 @@ from cagenet_engine.heat import (
     weld_for_heat,
 )
 from cagenet_engine.skeleton import Skeleton
-
-
-@pytest.fixture(scope="module")
-def mesh():
-    return humanoid(0)
 
 
 @pytest.fixture(scope="module")

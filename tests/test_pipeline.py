@@ -8,7 +8,7 @@ labels they produce mean nothing. Small cages (eps 0.02, 1000 faces, k = 32) kee
 
 import numpy as np
 import pytest
-from wild_meshes import humanoid, triangle_soup
+from wild_meshes import triangle_soup
 
 from cagenet_engine import pipeline
 from cagenet_engine.checkpoint import CheckpointError
@@ -48,11 +48,6 @@ def make_skeleton(order=None, **moved):
     parent_names = [None if BONES[name][2] < 0 else list(BONES)[BONES[name][2]] for name in names]
     parents = [-1 if parent is None else names.index(parent) for parent in parent_names]
     return Skeleton(names, heads, tails, parents)
-
-
-@pytest.fixture(scope="module")
-def mesh():
-    return humanoid(0)
 
 
 @pytest.fixture(scope="module")
