@@ -27,7 +27,10 @@ vertices unweighted. Here:
   see the bone through the body under it (test Alien 0.042 to 0.389), against the vertex's own piece the
   34 validation characters go from 0.597 to 0.587 (flipped soups 0.564 to 0.555, both sides counted);
   counting one side only leaves clean validation at 0.586 and takes it from 0.582 to 0.573 with Rigid
-  Parts, jittered soups from 0.591 to 0.587 (test clean 0.207 to 0.193);
+  Parts, jittered soups from 0.591 to 0.587 (test clean 0.207 to 0.193); on a soup welded again from
+  drifted copies, whose joins fuse pieces that only touch (a helmet onto the head under it, which then
+  hid the head bone from the helmet), a piece is what stays joined across edges of exactly two faces
+  (`_soup_pieces`): validation's jittered soups 0.587 to 0.582, test's 0.244 to 0.234;
 - every vertex gets a weight: one in no usable face follows its nearest bone, and a row the small-weight
   cut would empty keeps its uncut heat.
 
@@ -52,8 +55,8 @@ from .skeleton import Skeleton
 HEAT_SCALE = 4.0
 # Bumped whenever the weights this module computes change, so that stored heat weights (training's
 # `.heat.npy` beside each sample) are recomputed: 2 = with the visibility rule, 3 = soups welded
-# along matching edges first, 4 = one-sided visibility.
-HEAT_VERSION = 4
+# along matching edges first, 4 = one-sided visibility, 5 = a re-welded soup's pieces taken apart.
+HEAT_VERSION = 5
 # Vertices closer than this fraction of the mesh's longest side are one vertex (Blender's Merge by
 # Distance default, 1e-4 m, is 5e-5 of a 2 m character).
 WELD_FRACTION = 1e-5
@@ -80,6 +83,13 @@ _CHUNK = 4096  # vertices per block of the (n, B, 3) distance computation
 _BONE_BLOCK = 16  # bones per block of the solve
 # Pieces with fewer faces never hide a bone from their vertices (a soup's lone triangles, small bits).
 VISIBILITY_MIN_FACES = 8
+# On a soup welded again from drifted copies, the copies' joins also fuse pieces that merely touch (a
+# helmet onto the head under it), so there a piece is what stays joined across edges of exactly two
+# faces, and pieces with fewer than this share of the faces (the crumbs of a rough weld) join the piece
+# they share most vertices with. Validation's jittered soups, L1: 0.5875 with the welded pieces, 0.5832
+# with no crumbs joined, 0.5837 / 0.5831 joining those under 32 / 128 faces, 0.5823 / 0.5825 under 1% /
+# 3% of the faces.
+SOUP_PIECE_SHARE = 0.01
 # Faces a visibility ray may pass out through before it is taken as seeing its bone.
 _MAX_CROSSINGS = 16
 
@@ -316,21 +326,64 @@ def _nearest_bones(points, normals, skeleton: Skeleton) -> tuple[np.ndarray, np.
     return nearest, ties
 
 
-def _hidden_from_nearest_bone(V: np.ndarray, F: np.ndarray, skeleton: Skeleton, ties: np.ndarray):
-    """(n,) bool: vertices whose segment to the closest point of their nearest bone enters their own welded
+def _soup_pieces(F: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(piece of every vertex (n,), piece of every face (m,)) of a soup welded from drifted copies: faces
+    joined across edges that exactly two faces share; a piece with fewer than SOUP_PIECE_SHARE of the
+    faces joins the piece of at least that size that it shares most vertices with. A vertex belongs to
+    the largest piece among its faces'."""
+    m = len(F)
+    edges = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    _, edge, uses = np.unique(edges, axis=0, return_inverse=True, return_counts=True)
+    edge = edge.reshape(-1)
+    face = np.tile(np.arange(m), 3)
+    two = uses[edge] == 2
+    pairs = face[two][np.argsort(edge[two], kind="stable")].reshape(-1, 2)  # the two faces of each such edge
+    graph = scipy.sparse.coo_matrix((np.ones(len(pairs), np.int8), (pairs[:, 0], pairs[:, 1])), shape=(m, m))
+    _, face_piece = connected_components(graph, directed=False)
+    size = np.bincount(face_piece)
+    corner_vertex, corner_piece = F.reshape(-1), np.repeat(face_piece, 3)
+    order = np.lexsort((-size[corner_piece], corner_vertex))
+    first = np.ones(len(order), bool)
+    first[1:] = corner_vertex[order[1:]] != corner_vertex[order[:-1]]
+    vertex_piece = np.zeros(n, np.int64)
+    vertex_piece[corner_vertex[order[first]]] = corner_piece[order[first]]
+    small = size < SOUP_PIECE_SHARE * m
+    crumbs = np.flatnonzero(small[face_piece])
+    if crumbs.size:
+        # each corner of a small piece's face votes for the piece its vertex belongs to, if that is large
+        voter, vote = np.repeat(face_piece[crumbs], 3), vertex_piece[F[crumbs].reshape(-1)]
+        voter, vote = voter[~small[vote]], vote[~small[vote]]
+        key, count = np.unique(np.stack([voter, vote], axis=1), axis=0, return_counts=True)
+        key = key[np.lexsort((-count, key[:, 0]))]
+        winner = np.ones(len(key), bool)
+        winner[1:] = key[1:, 0] != key[:-1, 0]
+        joins = np.arange(len(size))
+        joins[key[winner, 0]] = key[winner, 1]
+        face_piece, vertex_piece = joins[face_piece], joins[vertex_piece]
+    return vertex_piece, face_piece
+
+
+def _hidden_from_nearest_bone(
+    V: np.ndarray, F: np.ndarray, skeleton: Skeleton, ties: np.ndarray, pieces=None
+) -> np.ndarray:
+    """(n,) bool: vertices whose segment to the closest point of their nearest bone enters their own
     piece through a face that looks at them (pieces of at least VISIBILITY_MIN_FACES faces; other pieces
     never hide). As Blender's bone heat, which counts only faces whose normal is against the ray, but
     tested against the vertex's own piece only: a shell over a body (armour, clothes) still sees the bone
-    through the body under it. The pieces are oriented (`_orient`) before this."""
+    through the body under it. The pieces are oriented (`_orient`) before this. `pieces`: (piece of every
+    vertex, piece of every face); by default the connected pieces of the welded mesh."""
     import igl
 
     n = len(V)
     hidden = np.zeros(n, bool)
-    graph = scipy.sparse.coo_matrix(
-        (np.ones(F.size, np.int8), (F.reshape(-1), np.roll(F, 1, axis=1).reshape(-1))), shape=(n, n)
-    )
-    _, piece = connected_components(graph, directed=False)
-    face_piece = piece[F[:, 0]]
+    if pieces is None:
+        graph = scipy.sparse.coo_matrix(
+            (np.ones(F.size, np.int8), (F.reshape(-1), np.roll(F, 1, axis=1).reshape(-1))), shape=(n, n)
+        )
+        _, piece = connected_components(graph, directed=False)
+        face_piece = piece[F[:, 0]]
+    else:
+        piece, face_piece = pieces
     bone = ties.argmax(axis=1)  # the nearest bone (the first of tied ones)
     heads, tails = skeleton.heads[bone], skeleton.tails[bone]
     axis = tails - heads
@@ -338,10 +391,11 @@ def _hidden_from_nearest_bone(V: np.ndarray, F: np.ndarray, skeleton: Skeleton, 
     t = np.clip(along / np.maximum(np.einsum("ij,ij->i", axis, axis), 1e-300), 0.0, 1.0)
     target = heads + t[:, None] * axis
     # the faces and vertices of each piece, grouped once (a mesh may have thousands of pieces)
+    ids = np.arange(max(int(piece.max()), int(face_piece.max())) + 2)
     face_order = np.argsort(face_piece, kind="stable")
-    face_bounds = np.searchsorted(face_piece[face_order], np.arange(piece.max() + 2))
+    face_bounds = np.searchsorted(face_piece[face_order], ids)
     vertex_order = np.argsort(piece, kind="stable")
-    vertex_bounds = np.searchsorted(piece[vertex_order], np.arange(piece.max() + 2))
+    vertex_bounds = np.searchsorted(piece[vertex_order], ids)
     for p in np.flatnonzero(np.diff(face_bounds) >= VISIBILITY_MIN_FACES):
         faces = np.ascontiguousarray(F[face_order[face_bounds[p]:face_bounds[p + 1]]])
         vertices = vertex_order[vertex_bounds[p]:vertex_bounds[p + 1]]
@@ -461,8 +515,12 @@ def bone_heat_weights(
         nearest, ties = _nearest_bones(Vu, _vertex_normals(Vu, Fu), skeleton)
         heat = mass * heat_scale / np.maximum(nearest, _DISTANCE_FLOOR * extent) ** 2
         # on soups welded again from drifted copies too (validation's jittered soups 0.591 -> 0.587 once
-        # only faces against the ray count; with both sides counted it had cost there)
-        hidden = _hidden_from_nearest_bone(Vu, Fu, skeleton, ties) if visibility else np.zeros(len(Vu), bool)
+        # only faces against the ray count; with both sides counted it had cost there), with their pieces
+        # taken apart where the copies' joins fused them (0.5875 -> 0.5823)
+        pieces = _soup_pieces(Fu, len(Vu)) if fraction > WELD_FRACTION else None
+        hidden = np.zeros(len(Vu), bool)
+        if visibility:
+            hidden = _hidden_from_nearest_bone(Vu, Fu, skeleton, ties, pieces)
         heat[hidden] = 0.0  # no heat source where the piece itself stands between vertex and bone
         ridge = 1e-12 * max(float(heat.mean()), 1e-300)  # keeps rows of area-less vertices solvable
         solve = scipy.sparse.linalg.splu((stiffness + scipy.sparse.diags(heat + ridge)).tocsc()).solve

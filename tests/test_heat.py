@@ -12,6 +12,7 @@ from cagenet_engine.heat import (
     SOUP_WELD_FRACTION,
     WELD_FRACTION,
     _matching_edge_joins,
+    _soup_pieces,
     cut_small_weights,
     heat_distances,
     weld_for_heat,
@@ -94,6 +95,42 @@ def test_matching_edges_join_copies_of_one_vertex_only():
     joins = _matching_edge_joins(drifted, soup_F, SOUP_EDGE_FRACTION * extent, None)
     assert len(joins) > 0.9 * 3 * len(F)  # nearly every edge of a closed mesh matches its twin: 2 joins each
     assert (source[joins[:, 0]] == source[joins[:, 1]]).mean() > 0.999
+
+
+def test_soup_pieces_part_at_a_shared_vertex_and_take_in_crumbs():
+    # two spheres glued at one vertex (A's top pole is B's bottom pole), and a one-face crumb hung on an
+    # edge of A (that edge then has three faces)
+    a_V, a_F = uv_sphere((0.0, 0.0, 0.0), 1.0)
+    b_V, b_F = uv_sphere((0.0, 0.0, 2.0), 1.0)
+    a_top, b_bottom = int(np.argmax(a_V[:, 2])), int(np.argmin(b_V[:, 2]))
+    b_index = np.arange(len(b_V)) + len(a_V)
+    b_index[b_bottom] = a_top
+    V = np.concatenate([a_V, b_V, [[2.0, 0.0, 0.0]]])
+    crumb = [a_F[0, 0], a_F[0, 1], len(V) - 1]
+    F = np.concatenate([a_F, b_index[b_F], [crumb]])
+    vertex_piece, face_piece = _soup_pieces(F, len(V))
+    on_a, on_b = face_piece[: len(a_F)], face_piece[len(a_F): len(a_F) + len(b_F)]
+    assert len(set(on_a)) == 1 and len(set(on_b)) == 1 and on_a[0] != on_b[0]
+    assert face_piece[-1] == on_a[0]  # the crumb joined the piece it hangs on
+    assert set(vertex_piece[b_index[b_index != a_top]]) == {on_b[0]}
+    assert vertex_piece[a_top] in (on_a[0], on_b[0])
+
+
+def test_a_shell_fused_to_the_body_by_a_drifted_weld_still_sees_its_bone(monkeypatch):
+    """A helmet 0.004 over a head: welding the drifted soup joins copies across the two, and against that
+    fused piece the head would hide its bone from the helmet; the soup's own pieces keep them apart."""
+    import cagenet_engine.heat as heat
+
+    V, F = _two_touching_spheres()
+    drifted, soup_F, _ = _drifted_soup(V, F, 1e-3)
+    heads, tails = [[0.0, 0.0, -0.3], [0.0, 0.0, 6.0]], [[0.0, 0.0, 0.3], [0.0, 0.0, 7.0]]
+    skeleton = Skeleton(["head", "far"], heads, tails, [-1, -1])
+    _, info = bone_heat_weights(drifted, soup_F, skeleton, return_info=True)
+    assert info["weld_fraction"] == SOUP_WELD_FRACTION
+    assert info["hidden_vertices"] < 0.05 * info["welded_vertices"]
+    monkeypatch.setattr(heat, "_soup_pieces", lambda F, n: None)  # the welded mesh's connected pieces
+    _, fused = bone_heat_weights(drifted, soup_F, skeleton, return_info=True)
+    assert fused["hidden_vertices"] > 0.2 * fused["welded_vertices"]
 
 
 def test_the_heat_does_not_depend_on_the_scale(mesh, clean):
