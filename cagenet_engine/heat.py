@@ -30,7 +30,8 @@ vertices unweighted. Here:
   Parts, jittered soups from 0.591 to 0.587 (test clean 0.207 to 0.193); on a soup welded again from
   drifted copies, whose joins fuse pieces that only touch (a helmet onto the head under it, which then
   hid the head bone from the helmet), a piece is what stays joined across edges of exactly two faces
-  (`_soup_pieces`): validation's jittered soups 0.587 to 0.582, test's 0.244 to 0.234;
+  (`_soup_pieces`): validation's jittered soups 0.587 to 0.582, test's 0.244 to 0.234 (0.581 and 0.233
+  with matching edges up to SOUP_EDGE_FRACTION = 0.0125 instead of 0.01);
 - every vertex gets a weight: one in no usable face follows its nearest bone, and a row the small-weight
   cut would empty keeps its uncut heat.
 
@@ -73,8 +74,10 @@ SOUP_WELD_FRACTION = 5e-3
 # with vertex joins alone; with matching edges first at 0.005 / 0.0075 / 0.01, 0.608 / 0.592 / 0.591
 # (every edge's best match, mutual or not: 0.598 at 0.0075); matching edges alone at 0.01, 0.629. The
 # vertex joins still merge pieces that touch (the Alien's helmet and head); keeping them to vertices that
-# matching edges left alone did not help (0.591).
-SOUP_EDGE_FRACTION = 1e-2
+# matching edges left alone did not help (0.591). Rechecked once visibility kept such pieces apart
+# (`_soup_pieces`): 0.5851 / 0.5823 / 0.5806 / 0.5804 at 0.0075 / 0.01 / 0.0125 / 0.015 (vertex joins
+# up to 0.004 / 0.006 with edges at 0.01: 0.5821 / 0.5871).
+SOUP_EDGE_FRACTION = 1.25e-2
 # Blender's cut of small weights (WEIGHT_LIMIT_END, WEIGHT_LIMIT_START): dropped below the first, faded in
 # up to the second.
 WEIGHT_CUT = (0.025, 0.05)
