@@ -262,6 +262,32 @@ def weld_for_heat(vertices, faces, *, part_ids=None) -> tuple[np.ndarray, np.nda
     return representative, _welded_faces(F, representative), SOUP_WELD_FRACTION
 
 
+def _checked_weld(weld, n: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """`weld_for_heat`'s (representative, welded faces, fraction) for a mesh of n vertices, or ValueError."""
+    try:
+        representative, welded, fraction = weld
+        representative = np.asarray(representative)
+        welded = np.asarray(welded)
+        fraction = float(fraction)
+    except (TypeError, ValueError):
+        raise ValueError(
+            "weld must be what weld_for_heat returned: (representative, welded faces, fraction)"
+        ) from None
+    if (
+        representative.shape != (n,)
+        or not np.issubdtype(representative.dtype, np.integer)
+        or (n and (representative.min() < 0 or representative.max() >= n))
+        or welded.ndim != 2
+        or welded.shape[1] != 3
+        or not np.issubdtype(welded.dtype, np.integer)
+        or (welded.size and (welded.min() < 0 or welded.max() >= n))
+    ):
+        raise ValueError(
+            f"weld does not belong to this mesh of {n} vertices: weld it with weld_for_heat(vertices, faces)"
+        )
+    return representative.astype(np.int64, copy=False), welded.astype(np.int64, copy=False), fraction
+
+
 def _orient(V: np.ndarray, F: np.ndarray, skeleton: Skeleton) -> np.ndarray:
     """Faces oriented consistently over each welded piece (`igl.bfs_orient`), and each piece turned so
     that its normals point away from the nearest bones on average (area-weighted)."""
@@ -469,6 +495,7 @@ def bone_heat_weights(
     part_ids=None,
     heat_scale: float = HEAT_SCALE,
     visibility: bool = True,
+    weld=None,
     return_info=False,
 ):
     """(n,B) float32 bone heat weights of every vertex, rows >= 0 summing to 1 (see the module's notes).
@@ -484,6 +511,10 @@ def bone_heat_weights(
     visibility : bool
         A vertex whose own piece hides its nearest bone gets no heat source (its weight diffuses from
         its neighbours): `_hidden_from_nearest_bone`.
+    weld : tuple, optional
+        What `weld_for_heat(vertices, faces, part_ids=part_ids)` returned for these same arguments, to
+        reuse a weld already made (`skin_weights` gives the same weld to Rigid Parts); by default the
+        mesh is welded here.
     return_info : bool
         Also return {"weld_fraction", "welded_vertices", "welded_faces", "loose_vertices",
         "hidden_vertices"}.
@@ -495,7 +526,9 @@ def bone_heat_weights(
         raise ValueError(f"heat_scale must be a positive number, got {heat_scale!r}")
     n = len(V)
     extent = float(np.ptp(V, axis=0).max()) if n > 1 else 1.0
-    representative, welded, fraction = weld_for_heat(V, F, part_ids=part_ids)
+    if weld is None:
+        weld = weld_for_heat(V, F, part_ids=part_ids)
+    representative, welded, fraction = _checked_weld(weld, n)
     used = np.unique(welded)  # welded vertices in at least one face
     local = np.full(n, -1, np.int64)
     local[used] = np.arange(len(used))

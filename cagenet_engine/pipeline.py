@@ -28,7 +28,8 @@ import numpy as np
 from .cage import build_cage
 from .checkpoint import CheckpointError, checkpoint_paths
 from .features import DEFAULT_RESOLUTION, volumetric_bone_distance
-from .heat import bone_heat_weights
+from .heat import WELD_FRACTION as HEAT_WELD_FRACTION
+from .heat import bone_heat_weights, weld_for_heat
 from .humanoid import humanoid_labels
 from .mesh import normalise_unit_box, validate_mesh
 from .mvc import CageBinding
@@ -497,9 +498,13 @@ def skin_weights(
         raise ValueError(f"rigid_parts must be True or False, got {rigid_parts!r}")
     unit_skeleton = skeleton.transformed(transform)
     _refuse_bones_far_outside(unit_skeleton, V_unit)
+    weld = None
     if method == "heat":
         stages.start("heat")
-        weights, method_info = bone_heat_weights(V_unit, F, unit_skeleton, part_ids=ids, return_info=True)
+        weld = weld_for_heat(V_unit, F, part_ids=ids)
+        weights, method_info = bone_heat_weights(
+            V_unit, F, unit_skeleton, part_ids=ids, weld=weld, return_info=True
+        )
         method_info = {"heat": method_info, "n_parts": None if ids is None else int(len(np.unique(ids)))}
     else:
         weights, method_info = _network_weights(
@@ -509,7 +514,11 @@ def skin_weights(
     stages.start("postprocess")
     rigid_info = {}
     if rigid_parts:
-        weights, pieces = rigid_part_weights(V_unit, F, weights, part_ids=ids, return_pieces=True)
+        # a drifted soup's pieces come from the weld bone heat made (Rigid Parts would make it again)
+        soup_weld = weld[0] if weld is not None and weld[2] > HEAT_WELD_FRACTION else None
+        weights, pieces = rigid_part_weights(
+            V_unit, F, weights, part_ids=ids, weld=soup_weld, return_pieces=True
+        )
         rigid_info = {"pieces": int(pieces["rigid"].size), "rigid_pieces": int(pieces["rigid"].sum())}
     weights = limit_influences(
         weights, max_influences=max_influences, prune_threshold=prune_threshold
@@ -691,7 +700,10 @@ def _armature_segment(vertices, faces, skeleton, part_ids, progress):
     # Rigid Parts on, every vertex counting as body when telling legs from arms: on the 15 validation
     # humanoids 81.5% of faces right, against 80.5% with rigid pieces left out of the body, 81.5% without
     # Rigid Parts (the same on flipped soups)
-    weights = rigid_part_weights(V, F, bone_heat_weights(V, F, skeleton, part_ids=ids), part_ids=ids)
+    weld = weld_for_heat(V, F, part_ids=ids)
+    soup_weld = weld[0] if weld[2] > HEAT_WELD_FRACTION else None
+    weights = bone_heat_weights(V, F, skeleton, part_ids=ids, weld=weld)
+    weights = rigid_part_weights(V, F, weights, part_ids=ids, weld=soup_weld)
     stages.start("labels")
     labelled = humanoid_labels(skeleton.names, skeleton.heads, skeleton.parents, V, weights)
     if not labelled.humanoid:

@@ -3,7 +3,8 @@
 Artists weight a sword, a helmet, a shield or a robot's plate to a single bone; smooth predicted weights
 bend such a piece where it crosses a joint. `rigid_part_weights` finds the pieces of a mesh (connected
 components after welding vertices that share a position, so a triangle soup or split seams give back the
-pieces a modeller made), judges a piece rigid when its predicted weight mass is concentrated on one
+pieces a modeller made; a soup whose copies of a vertex have drifted apart is welded as bone heat welds
+it, `heat.weld_for_heat`), judges a piece rigid when its predicted weight mass is concentrated on one
 bone, and gives every vertex of a rigid piece that bone alone.
 
 How a piece is judged: it is rigid when it is small (its bounding box's longest side at most
@@ -11,9 +12,15 @@ RIGID_EXTENT of the mesh's: a helmet, a buckle, an eye, a short haircut, too sma
 bone that carries most of its predicted weight carries at least RIGID_SHARE of it (`dominant_share`,
 area-weighted: a robot's forearm plate, a sheath, a spear). A body, a shirt, trousers or long hair are
 large and share their weight between the bones of the joints they span. Two guards: pieces of fewer than
-RIGID_MIN_FACES faces are left as they are (a jittered soup's triangles do not weld, and none of them is a
-part a modeller made), and so is a piece covering more than RIGID_MAX_AREA of the surface (a body, even
-one mostly on its root bone).
+RIGID_MIN_FACES faces are left as they are (stray fragments, none of them a part a modeller made), and so
+is a piece covering more than RIGID_MAX_AREA of the surface (a body, even one mostly on its root bone).
+
+On a drifted soup (the evaluation's jittered soups) the pieces were at first the lone triangles, so
+nothing was ever rigid. Welded as bone heat welds it, the 34 validation characters' jittered soups go from
+L1 0.581 to 0.566 with Rigid Parts (test: 0.2332 to 0.2329); the pieces that bone heat's visibility uses
+there (`heat._soup_pieces`, joined across two-face edges only) split bodies into stiff fragments (0.570,
+test 0.234: the Llama 0.082 to 0.123), and using those only where they are closed did no better (0.563,
+test 0.235).
 
 The rule and its thresholds come from the pieces of 8 or more faces of two sets no network was trained
 on (`scripts/rigid_parts_sweep.py`, docs/RESULTS.md "Rigid parts"): the 34 validation characters (0 A.D.
@@ -29,6 +36,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from .heat import LONE_FACE_SHARE, _lone_face_share, _welded_faces, weld_for_heat
 from .mesh import validate_mesh
 
 # A piece whose dominant bone carries at least this share of its (area-weighted) weight is rigid.
@@ -45,14 +53,21 @@ RIGID_MAX_AREA = 0.3
 WELD_FRACTION = 1e-5
 
 
-def mesh_pieces(vertices, faces, *, part_ids=None) -> np.ndarray:
+def mesh_pieces(vertices, faces, *, part_ids=None, weld=None) -> np.ndarray:
     """(n,) int64 piece of every vertex: connected components of the faces after welding positions.
+
+    Vertices within WELD_FRACTION of each other are one; when that leaves more than heat's
+    LONE_FACE_SHARE of the faces sharing no vertex (a soup whose copies of a vertex drifted apart), the
+    mesh is welded as bone heat welds it instead (`heat.weld_for_heat`).
 
     Parameters
     ----------
     vertices : (n,3) float; faces : (m,3) int.
     part_ids : (n,) int, optional
         Vertices of different parts (objects) are never welded together, even where they touch.
+    weld : (n,) int, optional
+        The vertex every vertex is welded to (`weld_for_heat`'s first output for the same mesh and
+        part_ids), to reuse a weld already made; by default the mesh is welded here.
 
     Returns
     -------
@@ -70,8 +85,21 @@ def mesh_pieces(vertices, faces, *, part_ids=None) -> np.ndarray:
         if ids.shape != (n,) or not np.issubdtype(ids.dtype, np.integer):
             raise ValueError(f"part_ids must be an (n,) = ({n},) integer array, got {ids.dtype} {ids.shape}")
         keys = np.column_stack([ids.astype(np.int64), keys])
-    _, welded = np.unique(keys, axis=0, return_inverse=True)
-    welded = welded.reshape(-1)
+    if weld is not None:
+        welded = np.asarray(weld)
+        if welded.shape != (n,) or not np.issubdtype(welded.dtype, np.integer) or not (
+            0 <= welded.min() and welded.max() < n
+        ):
+            raise ValueError(
+                f"weld must be an (n,) = ({n},) array of this mesh's vertex indices, got {welded.dtype} "
+                f"{welded.shape}"
+            )
+        welded = welded.astype(np.int64)
+    else:
+        _, welded = np.unique(keys, axis=0, return_inverse=True)
+        welded = welded.reshape(-1)
+        if len(F) and _lone_face_share(_welded_faces(F, welded), n) > LONE_FACE_SHARE:
+            welded, _, _ = weld_for_heat(V, F, part_ids=part_ids)
     # Graph over vertices: face edges plus an edge from every vertex to its weld representative.
     rows = np.concatenate([F[:, 0], F[:, 1], F[:, 2], np.arange(n)])
     cols = np.concatenate([F[:, 1], F[:, 2], F[:, 0], n + welded])
@@ -145,6 +173,7 @@ def rigid_part_weights(
     min_faces: int = RIGID_MIN_FACES,
     max_area: float = RIGID_MAX_AREA,
     extent: float = RIGID_EXTENT,
+    weld=None,
     return_pieces: bool = False,
 ):
     """(n,B) weights where every rigid piece follows its dominant bone alone.
@@ -163,6 +192,8 @@ def rigid_part_weights(
     extent : float in [0, 1]
         Pieces whose bounding box's longest side is at most this share of the mesh's are rigid whatever
         their dominant share (0: only the share decides).
+    weld : (n,) int, optional
+        The vertex every vertex is welded to, to reuse a weld already made (see `mesh_pieces`).
     return_pieces : bool
         Also return a dict: "pieces" (n,) piece of every vertex, "rigid" (p,) bool, "bone" (p,) int,
         "share" (p,) float, "extent" (p,) float.
@@ -182,7 +213,7 @@ def rigid_part_weights(
         raise ValueError(f"weights must have shape (n, B) = ({len(V)}, B >= 1), got {W.shape}")
     if not np.isfinite(W).all() or (W < 0).any():
         raise ValueError("weights must be finite and >= 0")
-    pieces = mesh_pieces(V, F, part_ids=part_ids)
+    pieces = mesh_pieces(V, F, part_ids=part_ids, weld=weld)
     n_pieces = int(pieces.max()) + 1 if len(pieces) else 0
     areas = vertex_areas(V, F)
     bone, piece_share = dominant_share(W, areas, pieces)

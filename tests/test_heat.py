@@ -68,6 +68,13 @@ def test_a_soup_whose_copies_drifted_apart_is_welded_again(mesh, clean):
     unwelded = np.abs(bone_heat_weights(drifted, soup_F, make_skeleton(), heat_scale=4.0) - weights).max()
     assert unwelded == 0.0  # deterministic
     assert np.abs(weights - clean[0][F.ravel()]).sum(axis=1).mean() < 0.05
+    # a weld made beforehand (skin_weights makes one for heat and Rigid Parts) gives the same weights
+    weld = weld_for_heat(drifted, soup_F)
+    np.testing.assert_array_equal(bone_heat_weights(drifted, soup_F, make_skeleton(), weld=weld), weights)
+    with pytest.raises(ValueError, match="weld does not belong to this mesh"):
+        bone_heat_weights(V, F, make_skeleton(), weld=weld)
+    with pytest.raises(ValueError, match="weld must be what weld_for_heat returned"):
+        bone_heat_weights(drifted, soup_F, make_skeleton(), weld=weld[0])
 
 
 def _two_touching_spheres():

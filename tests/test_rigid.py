@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from wild_meshes import box, triangle_soup, uv_sphere
 
+from cagenet_engine.heat import weld_for_heat
 from cagenet_engine.rigid import (
     RIGID_MIN_FACES,
     dominant_share,
@@ -118,3 +119,28 @@ def test_bad_weights_are_refused():
         rigid_part_weights(V, F, np.ones((len(V) - 1, 2)))
     with pytest.raises(ValueError, match="finite"):
         rigid_part_weights(V, F, np.full((len(V), 2), np.nan))
+
+
+def test_a_drifted_soup_welds_back_into_its_pieces_and_its_prop_goes_rigid():
+    # Every corner its own vertex and jittered as the evaluation's soups are (sigma 0.002 of the size):
+    # welding positions alone leaves every triangle a piece of its own, too small to be rigid.
+    V, F, on_prop = body_and_prop()
+    soup_V, soup_F = triangle_soup(V, F, flip_fraction=0.5, seed=0)
+    sigma = 0.002 * np.ptp(V, axis=0).max()
+    soup_V = soup_V + np.random.default_rng(1).normal(scale=sigma, size=soup_V.shape)
+    prop_corner = on_prop[F.reshape(-1)]  # triangle_soup keeps the corners in face order
+    pieces = mesh_pieces(soup_V, soup_F)
+    assert pieces.max() == 1
+    assert (pieces == prop_corner.astype(int)).all()
+    W = np.where(prop_corner[:, None], [0.2, 0.7, 0.1], [0.3, 0.3, 0.4])
+    out = rigid_part_weights(soup_V, soup_F, W)
+    assert (out[prop_corner] == [0.0, 1.0, 0.0]).all()
+    np.testing.assert_allclose(out[~prop_corner], W[~prop_corner], rtol=1e-6)
+    # the weld bone heat made is taken as it is, and one that belongs to another mesh is refused
+    representative, _, _ = weld_for_heat(soup_V, soup_F)
+    assert (mesh_pieces(soup_V, soup_F, weld=representative) == pieces).all()
+    assert mesh_pieces(soup_V, soup_F, weld=np.arange(len(soup_V))).max() == len(soup_F) - 1
+    with pytest.raises(ValueError, match="weld must be"):
+        rigid_part_weights(soup_V, soup_F, W, weld=representative[:-1])
+    with pytest.raises(ValueError, match="weld must be"):
+        mesh_pieces(soup_V, soup_F, weld=np.full(len(soup_V), len(soup_V)))
