@@ -8,6 +8,7 @@ clean-up, on the clean meshes or on one wild variant of the evaluation (`--varia
 
     .venv/bin/python benchmarks/heat_validation.py --eval out/eval_val34 --subset validation
     .venv/bin/python benchmarks/heat_validation.py --subset validation --variant soup_jitter
+    .venv/bin/python benchmarks/heat_validation.py --subset validation --caps 4,6,8,0   # Max Influences
 """
 
 from __future__ import annotations
@@ -17,7 +18,13 @@ from pathlib import Path
 
 import numpy as np
 
-from cagenet_engine import RIGGING_MAX_INFLUENCES, RIGGING_PRUNE_THRESHOLD, metrics, skin_weights
+from cagenet_engine import (
+    RIGGING_MAX_INFLUENCES,
+    RIGGING_PRUNE_THRESHOLD,
+    limit_influences,
+    metrics,
+    skin_weights,
+)
 from training.data.character import load_character
 from training.evaluation.measure import (
     VARIANTS,
@@ -46,7 +53,15 @@ def main(argv=None):
     add_character_arguments(parser)
     parser.add_argument("--variant", default="clean", choices=VARIANTS, help="the meshes scored")
     parser.add_argument("--seed", type=int, default=0, help="the variants' seed (evaluate.py's default)")
+    parser.add_argument(
+        "--caps", default="",
+        help="also score Rigid Parts with the clean-up at these Max Influences (comma-separated, 0: no cap; "
+        "weights under the add-on's Prune Below dropped), e.g. 4,6,8,0",
+    )
     args = parser.parse_args(argv)
+    caps = [int(c) for c in args.caps.split(",") if c.strip()]
+    if any(c < 0 for c in caps):
+        parser.error(f"--caps must be integers >= 0 (0: no cap), got {args.caps!r}")
     characters, _ = split_characters(args.cache, args.split, args.subset)
     table = {}
     for relative_path, cache_file in characters:
@@ -62,6 +77,14 @@ def main(argv=None):
         for name, options in HEAT_RUNS.items():
             weights = skin_weights(mesh.vertices, mesh.faces, skeleton, part_ids=mesh.part_ids, **options)
             row[name] = metrics.skinning_metrics(weights.astype(np.float64), target)
+            if options == {"rigid_parts": True}:
+                rigid = weights
+        for cap in caps:
+            capped = limit_influences(
+                rigid, max_influences=cap or None, prune_threshold=RIGGING_PRUNE_THRESHOLD
+            )
+            name = f"rigid parts, at most {cap or 'any number of'} bones, < {RIGGING_PRUNE_THRESHOLD} dropped"
+            row[name] = metrics.skinning_metrics(capped, target)
         print(relative_path, " ".join(f"{name}: {m['l1']:.3f}" for name, m in row.items()), flush=True)
         for name, found in row.items():
             table.setdefault(name, []).append((found["l1"], found["f1"]))

@@ -58,7 +58,7 @@ def test_defaults_match_the_paper_the_engine_and_game_engines():
 
     props = bpy.context.scene.cagenet_skin
     defaults = properties.SkinSettings()
-    assert (defaults.cage_faces, defaults.eps, defaults.max_influences) == (0, 0.01, 4)
+    assert (defaults.cage_faces, defaults.eps, defaults.max_influences) == (0, 0.01, 8)
     # SkinSettings writes the engine's rigging defaults out (reading them would load the engine at
     # registration): they must stay the engine's, the post-processing the evaluation measures as "ours,
     # add-on defaults" (training/evaluate.py)

@@ -102,7 +102,7 @@ class SkinSettings:
     eps: float = 0.01
     # cagenet_engine.RIGGING_MAX_INFLUENCES and RIGGING_PRUNE_THRESHOLD, written out because reading them
     # imports the whole engine at registration; blender_tests/test_registration.py checks they agree.
-    max_influences: int = 4
+    max_influences: int = 8
     prune_threshold: float = 0.01
     rigid_parts: bool = True
     normalise: bool = True
@@ -150,7 +150,9 @@ class CAGENET_PG_settings(bpy.types.PropertyGroup):
     )
     max_influences: IntProperty(
         name="Max Influences",
-        description="Most bones that may move one vertex (4 for most game engines); 0 keeps every bone",
+        description="Most bones that may move one vertex (8: what artists' weights and Unreal use; 4 for "
+        "engines that take no more, though Blender's glTF exporter and Unity limit to 4 themselves); 0 keeps "
+        "every bone",
         default=SkinSettings.max_influences,
         min=0,
         max=32,

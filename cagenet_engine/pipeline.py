@@ -53,9 +53,13 @@ DEFAULT_SEG_CHECKPOINT = CHECKPOINT_DIR / "seg"
 # Cage face budget when neither the caller nor the checkpoint's training record gives one (the paper's).
 DEFAULT_CAGE_FACES = 12000
 # What the add-on and batch apply to the raw weights unless told otherwise (the API applies nothing):
-# at most 4 bones per vertex (most game engines), weights below 0.01 cleaned away as a rigger would
-# (Blender's own bone heat also drops its weights below a few hundredths).
-RIGGING_MAX_INFLUENCES = 4
+# at most 8 bones per vertex, weights below 0.01 cleaned away as a rigger would (Blender's own bone heat
+# also drops its weights below a few hundredths). 8, not 4: the artists' own weights use more than 4
+# bones on 12% of the test characters' vertices (35% of the Pineapple's), and a cap of 4 costs L1 on
+# both held-out sets (validation 0.5735 -> 0.5746, test 0.189 -> 0.200, with Rigid Parts; 6, 8 and no cap
+# give 0.5735 on validation); Unreal keeps 8, and Blender's glTF exporter and Unity's importer cut to 4
+# themselves where an engine needs it (docs/RESULTS.md "How many bones per vertex").
+RIGGING_MAX_INFLUENCES = 8
 RIGGING_PRUNE_THRESHOLD = 0.01
 
 # A bone lying entirely outside the mesh's bounding box grown by this much on every side (unit-box units,

@@ -50,7 +50,7 @@ DEFAULT_OUT = REPO_ROOT / "docs" / "REAL_FILES.md"
 DEFAULT_JSONL = REPO_ROOT / "docs" / "real_files" / "results.jsonl"
 
 # The add-on's output contract (cagenet_addon/properties.py defaults, operators.py ids).
-MAX_INFLUENCES = 4
+MAX_INFLUENCES = 8  # cagenet_engine.RIGGING_MAX_INFLUENCES, the add-on's Max Influences default
 ROW_SUM_TOLERANCE = 1e-4
 POSE_TOLERANCE = 1e-6
 SEGMENT_ATTRIBUTE = "cagenet_segment"
@@ -69,7 +69,7 @@ ACCEPTABLE_REFUSALS = (
 CHECKS = {
     "weighted": "every vertex of every selected mesh has a bone group weight > 0",
     "rows_sum_1": f"bone weights of every vertex sum to 1 within {ROW_SUM_TOLERANCE:g}",
-    "max_4": f"at most {MAX_INFLUENCES} influences per vertex",
+    "max_influences": f"at most {MAX_INFLUENCES} influences per vertex",
     "groups_are_bones": "every vertex group written names a bone of the armature",
     "modifier": "exactly one Armature modifier points at the armature, and no other armature's modifier "
     "deforms through the groups Skin wrote (such a leftover modifier moves the mesh too wherever that "
@@ -254,7 +254,7 @@ def _weight_checks(armature, meshes):
     worst = {
         "weighted": [],
         "rows_sum_1": [],
-        "max_4": [],
+        "max_influences": [],
         "groups_are_bones": [],
         "modifier": [],
         "parent": [],
@@ -274,7 +274,7 @@ def _weight_checks(armature, meshes):
             worst["rows_sum_1"].append(f"{obj.name}: |sum - 1| up to {error:.2g}")
         influences = int((bone_weights > 0).sum(axis=1).max()) if len(weights) else 0
         if influences > MAX_INFLUENCES:
-            worst["max_4"].append(f"{obj.name}: {influences} influences")
+            worst["max_influences"].append(f"{obj.name}: {influences} influences")
         modifiers = [m for m in obj.modifiers if m.type == "ARMATURE"]
         ours = [m for m in modifiers if m.object == armature]
         # another armature's modifier deforms through the groups named like its bones

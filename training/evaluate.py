@@ -15,7 +15,7 @@ imported ("clean": seams split, parts separate, as a user has it) and in three w
 noise, sigma 0.002 of the unit box). Ground truth follows every variant vertex to its source vertex.
 
 Skinning methods (`SKIN_METHODS`): "ours" (`cagenet_engine.skin_weights` with the shipped checkpoint, raw
-softmax weights); "ours_addon" (the same with the add-on's default clean-up: at most 4 bones per vertex,
+softmax weights); "ours_addon" (the same with the add-on's default clean-up: at most 8 bones per vertex,
 weights below 0.01 dropped, `RIGGING_MAX_INFLUENCES` / `RIGGING_PRUNE_THRESHOLD`); "bone_heat" (Blender's
 Automatic Weights on the mesh as given); "bone_heat_merged" (Merge by Distance at Blender's default 1e-4
 first, what a user tries next); "nearest_bone"; "nocage" (the paper's baseline: DiffusionNet trained and run

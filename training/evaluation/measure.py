@@ -45,7 +45,7 @@ SEG_VARIANTS = ("clean", "soup", "soup_flipped")  # the paper's souped test set 
 JITTER_SIGMA = 0.002  # unit-box units
 METHOD_LABELS = {
     "ours": "Cage Skin (ours)",
-    "ours_addon": "Cage Skin, add-on clean-up (4 bones, < 0.01 dropped)",
+    "ours_addon": "Cage Skin, add-on clean-up (8 bones, < 0.01 dropped)",
     "ours_rigid": "Cage Skin, rigid parts",
     "ours_addon_rigid": "Cage Skin, rigid parts and add-on clean-up",
     "network": "Cage Skin's network (CageNet on the cage)",
