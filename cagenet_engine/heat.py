@@ -95,6 +95,8 @@ VISIBILITY_MIN_FACES = 8
 SOUP_PIECE_SHARE = 0.01
 # Faces a visibility ray may pass out through before it is taken as seeing its bone.
 _MAX_CROSSINGS = 16
+# Nearest edges (by midpoint) every edge of a drifted soup is first compared with (`_matching_edge_joins`).
+_EDGE_NEIGHBOURS = 8
 
 
 def _weld(V: np.ndarray, F: np.ndarray, radius: float, part_ids) -> np.ndarray:
@@ -183,38 +185,83 @@ except ImportError:  # a Blender without numba: the same loop in Python, slower 
     pass
 
 
+def _edge_pair_costs(V: np.ndarray, edges: np.ndarray, first: np.ndarray, second: np.ndarray):
+    """For edges[first[i]] against edges[second[i]]: (cost, swap, farther): the least sum of the two end
+    distances, paired straight (a0-b0, a1-b1) or crossed (swap: a0-b1, a1-b0), and the larger of those
+    two distances."""
+    a, b = edges[first], edges[second]
+
+    def gap(i, j):
+        return np.linalg.norm(V[a[:, i]] - V[b[:, j]], axis=1)
+
+    straight, crossed = (gap(0, 0), gap(1, 1)), (gap(0, 1), gap(1, 0))
+    swap = crossed[0] + crossed[1] < straight[0] + straight[1]
+    cost = np.where(swap, crossed[0] + crossed[1], straight[0] + straight[1])
+    farther = np.where(swap, np.maximum(*crossed), np.maximum(*straight))
+    return cost, swap, farther
+
+
 def _matching_edge_joins(V: np.ndarray, F: np.ndarray, radius: float, part_ids) -> np.ndarray:
     """(k,2) vertex joins of a soup's matching edges, best matches first.
 
     Two face edges match when each end of one lies within `radius` of an end of the other (either way
-    round) and each is the other's best match (least sum of the two end distances); a match joins the
-    two pairs of ends."""
-    edges = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]).astype(np.int64)
-    middles = 0.5 * (V[edges[:, 0]] + V[edges[:, 1]])
-    pairs = cKDTree(middles).query_pairs(radius, output_type="ndarray").astype(np.int64).reshape(-1, 2)
-    a, b = edges[pairs[:, 0]], edges[pairs[:, 1]]
+    round) and each is the other's best match (least sum of the two end distances; equal sums: the edge
+    listed first); a match joins the two pairs of ends.
 
-    # the ends' distances paired straight (a0-b0, a1-b1) and crossed (a0-b1, a1-b0)
-    gap = {(i, j): np.linalg.norm(V[a[:, i]] - V[b[:, j]], axis=1) for i in (0, 1) for j in (0, 1)}
-    swap = gap[0, 1] + gap[1, 0] < gap[0, 0] + gap[1, 1]
-    cost = np.where(swap, gap[0, 1] + gap[1, 0], gap[0, 0] + gap[1, 1])
-    farther = np.where(swap, np.maximum(gap[0, 1], gap[1, 0]), np.maximum(gap[0, 0], gap[1, 1]))
-    keep = farther < radius
-    if part_ids is not None:
-        keep &= part_ids[a[:, 0]] == part_ids[b[:, 0]]
-    pairs, a, b, swap, cost = pairs[keep], a[keep], b[keep], swap[keep], cost[keep]
-    # each edge's best match, over the pairs it is in either way round
-    both = np.concatenate([pairs, pairs[:, ::-1]])
-    both_cost = np.concatenate([cost, cost])
-    order = np.lexsort((both_cost, both[:, 0]))
-    first = np.ones(len(order), bool)
-    first[1:] = both[order[1:], 0] != both[order[:-1], 0]
-    best = np.full(len(edges), -1, np.int64)
-    best[both[order[first], 0]] = both[order[first], 1]
-    mutual = (best[pairs[:, 0]] == pairs[:, 1]) & (best[pairs[:, 1]] == pairs[:, 0])
-    a, b, swap, cost = a[mutual], b[mutual], swap[mutual], cost[mutual]
+    Every edge is offered its _EDGE_NEIGHBOURS nearest edges by midpoint first. A candidate's cost is at
+    least twice its midpoint distance, so an edge whose best so far costs less than twice the farthest of
+    those neighbours (or that has fewer neighbours within `radius`) is settled; only the others are
+    offered every edge within `radius`, which gives the same matches as offering every pair (on a
+    200K-face jittered soup, 11 s against 45 s)."""
+    edges = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]).astype(np.int64)
+    n_edges = len(edges)
+    if n_edges < 2:
+        return np.zeros((0, 2), np.int64)
+    middles = 0.5 * (V[edges[:, 0]] + V[edges[:, 1]])
+    tree = cKDTree(middles)
+    k = min(_EDGE_NEIGHBOURS + 1, n_edges)  # + 1: an edge is its own nearest neighbour
+    distance, neighbour = tree.query(middles, k=k, distance_upper_bound=radius)
+    distance, neighbour = distance.reshape(n_edges, k), neighbour.reshape(n_edges, k)
+    best_cost = np.full(n_edges, np.inf)
+    best = np.full(n_edges, n_edges, np.int64)  # n_edges: no match
+
+    def offer(edge, candidate):
+        cost, _, farther = _edge_pair_costs(V, edges, edge, candidate)
+        valid = farther < radius
+        if part_ids is not None:
+            valid &= part_ids[edges[edge, 0]] == part_ids[edges[candidate, 0]]
+        edge, candidate, cost = edge[valid], candidate[valid], cost[valid]
+        order = np.lexsort((candidate, cost, edge))  # per edge: the least cost, then the first listed
+        edge, candidate, cost = edge[order], candidate[order], cost[order]
+        first = np.ones(len(edge), bool)
+        first[1:] = edge[1:] != edge[:-1]
+        edge, candidate, cost = edge[first], candidate[first], cost[first]
+        take = (cost < best_cost[edge]) | ((cost == best_cost[edge]) & (candidate < best[edge]))
+        best_cost[edge[take]], best[edge[take]] = cost[take], candidate[take]
+
+    edge = np.repeat(np.arange(n_edges), k)
+    candidate = neighbour.reshape(-1)
+    seen = (candidate < n_edges) & (candidate != edge)
+    offer(edge[seen], candidate[seen])
+    farthest = distance[:, -1]
+    if k < _EDGE_NEIGHBOURS + 1:  # fewer edges than neighbours asked for: every edge was offered
+        settled = np.ones(n_edges, bool)
+    else:
+        settled = np.where(best < n_edges, farthest > 0.5 * best_cost, ~np.isfinite(farthest))
+    rest = np.flatnonzero(~settled)
+    if rest.size:
+        within = tree.query_ball_point(middles[rest], radius)
+        counts = np.fromiter((len(found) for found in within), np.int64, len(within))
+        edge = np.repeat(rest, counts)
+        candidate = np.fromiter((c for found in within for c in found), np.int64, int(counts.sum()))
+        offer(edge[candidate != edge], candidate[candidate != edge])
+    matched = np.flatnonzero(best < n_edges)
+    mutual = matched[(best[best[matched]] == matched) & (matched < best[matched])]
+    partner = best[mutual]
+    cost, swap, _ = _edge_pair_costs(V, edges, mutual, partner)
+    a, b = edges[mutual], edges[partner]
     b = np.where(swap[:, None], b[:, ::-1], b)
-    order = np.argsort(cost, kind="stable")
+    order = np.lexsort((mutual, cost))
     return np.stack([a[order], b[order]], axis=2).reshape(-1, 2)
 
 

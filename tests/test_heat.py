@@ -6,7 +6,7 @@ import pytest
 from test_pipeline import BONES, make_skeleton
 from wild_meshes import triangle_soup, uv_sphere
 
-from cagenet_engine import DEFAULT_SKIN_METHOD, SKIN_METHODS, bone_heat_weights, skin_weights
+from cagenet_engine import DEFAULT_SKIN_METHOD, SKIN_METHODS, bone_heat_weights, heat, skin_weights
 from cagenet_engine.heat import (
     SOUP_EDGE_FRACTION,
     SOUP_WELD_FRACTION,
@@ -102,6 +102,45 @@ def test_matching_edges_join_copies_of_one_vertex_only():
     joins = _matching_edge_joins(drifted, soup_F, SOUP_EDGE_FRACTION * extent, None)
     assert len(joins) > 0.9 * 3 * len(F)  # nearly every edge of a closed mesh matches its twin: 2 joins each
     assert (source[joins[:, 0]] == source[joins[:, 1]]).mean() > 0.999
+
+
+def _every_pair_edge_joins(V, F, radius):
+    """The matching-edge rule offered every pair of edges (a slow reference): each edge's best partner
+    within radius at both ends, least sum of end distances, equal sums to the first listed; mutual
+    best pairs, least sum first."""
+    edges = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    ends = V[edges]  # (e, 2, 3)
+    straight = np.linalg.norm(ends[:, None, :, :] - ends[None, :, :, :], axis=3)  # a_i - b_i
+    crossed = np.linalg.norm(ends[:, None, :, :] - ends[None, :, ::-1, :], axis=3)  # a_i - b_(1-i)
+    swap = crossed.sum(axis=2) < straight.sum(axis=2)
+    cost = np.where(swap, crossed.sum(axis=2), straight.sum(axis=2))
+    farther = np.where(swap, crossed.max(axis=2), straight.max(axis=2))
+    cost[(farther >= radius) | np.eye(len(edges), dtype=bool)] = np.inf
+    best = cost.argmin(axis=1)  # argmin takes the first of equal costs
+    has = np.isfinite(cost.min(axis=1))
+    joins = []
+    for e in np.flatnonzero(has):
+        partner = best[e]
+        if e < partner and best[partner] == e:
+            b = edges[partner][::-1] if swap[e, partner] else edges[partner]
+            joins.append((cost[e, partner], e, [[edges[e][0], b[0]], [edges[e][1], b[1]]]))
+    joins.sort(key=lambda join: (join[0], join[1]))
+    return np.array([pair for join in joins for pair in join[2]], np.int64).reshape(-1, 2)
+
+
+@pytest.mark.parametrize("neighbours", [1, 2, 8])
+def test_matching_edges_are_those_of_every_pair(monkeypatch, neighbours):
+    # The engine offers each edge its nearest few edges and only the unsettled ones every edge within the
+    # radius; with 1, 2 or 8 neighbours first, the matches must be those of offering every pair.
+    V, F = uv_sphere((0.0, 0.0, 0.0), 1.0, n_rings=6, n_segments=10)
+    # noise large for this coarse sphere, so that an edge's nearest midpoints are often not its best match
+    drifted, soup_F, _ = _drifted_soup(V, F, 2e-2, seed=7)
+    radius = 0.2
+    monkeypatch.setattr(heat, "_EDGE_NEIGHBOURS", neighbours)
+    found = _matching_edge_joins(drifted, soup_F, radius, None)
+    expected = _every_pair_edge_joins(drifted, soup_F, radius)
+    assert len(expected) > 0.8 * 3 * len(soup_F)  # most edges do match
+    np.testing.assert_array_equal(found, expected)
 
 
 def test_soup_pieces_part_at_a_shared_vertex_and_take_in_crumbs():
