@@ -402,18 +402,22 @@ def _nearest_bones(points, normals, skeleton: Skeleton) -> tuple[np.ndarray, np.
     return nearest, ties
 
 
-def _soup_pieces(F: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+def _soup_pieces(F: np.ndarray, n: int, *, across_every_shared_edge=False) -> tuple[np.ndarray, np.ndarray]:
     """(piece of every vertex (n,), piece of every face (m,)) of a soup welded from drifted copies: faces
-    joined across edges that exactly two faces share; a piece with fewer than SOUP_PIECE_SHARE of the
-    faces joins the piece of at least that size that it shares most vertices with. A vertex belongs to
-    the largest piece among its faces'."""
+    joined across edges that exactly two faces share (with `across_every_shared_edge`, across every edge
+    two or more faces share: faces that meet only at a vertex stay apart); a piece with fewer than
+    SOUP_PIECE_SHARE of the faces joins the piece of at least that size that it shares most vertices
+    with. A vertex belongs to the largest piece among its faces'."""
     m = len(F)
     edges = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
     _, edge, uses = np.unique(edges, axis=0, return_inverse=True, return_counts=True)
     edge = edge.reshape(-1)
     face = np.tile(np.arange(m), 3)
-    two = uses[edge] == 2
-    pairs = face[two][np.argsort(edge[two], kind="stable")].reshape(-1, 2)  # the two faces of each such edge
+    joining = uses[edge] >= 2 if across_every_shared_edge else uses[edge] == 2
+    order = np.argsort(edge[joining], kind="stable")
+    by_edge, faces_by_edge = edge[joining][order], face[joining][order]
+    chained = by_edge[1:] == by_edge[:-1]  # each face to the next one around the same edge
+    pairs = np.stack([faces_by_edge[:-1][chained], faces_by_edge[1:][chained]], axis=1)
     graph = scipy.sparse.coo_matrix((np.ones(len(pairs), np.int8), (pairs[:, 0], pairs[:, 1])), shape=(m, m))
     _, face_piece = connected_components(graph, directed=False)
     size = np.bincount(face_piece)

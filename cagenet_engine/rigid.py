@@ -16,11 +16,13 @@ RIGID_MIN_FACES faces are left as they are (stray fragments, none of them a part
 is a piece covering more than RIGID_MAX_AREA of the surface (a body, even one mostly on its root bone).
 
 On a drifted soup (the evaluation's jittered soups) the pieces were at first the lone triangles, so
-nothing was ever rigid. Welded as bone heat welds it, the 34 validation characters' jittered soups go from
-L1 0.581 to 0.566 with Rigid Parts (test: 0.2332 to 0.2329); the pieces that bone heat's visibility uses
-there (`heat._soup_pieces`, joined across two-face edges only) split bodies into stiff fragments (0.570,
-test 0.234: the Llama 0.082 to 0.123), and using those only where they are closed did no better (0.563,
-test 0.235).
+nothing was ever rigid. Such a soup is welded as bone heat welds it, and its pieces are the faces joined
+across every edge the welded faces share (`_drifted_soup_pieces`): the weld also joins copies where two
+pieces only touch (a helmet on a head), and those part again at the vertices they share; pieces under 1%
+of the faces join a neighbour. The 34 validation characters' jittered soups, L1 with Rigid Parts (and
+the add-on's clean-up): 0.581 with the lone triangles, 0.566 with the weld's connected pieces, 0.565 with
+these (test: 0.2332, 0.2329, 0.228). Joining only across edges of exactly two faces (bone heat's
+visibility pieces) splits bodies into stiff fragments (0.570, test 0.234: the Llama 0.082 to 0.123).
 
 The rule and its thresholds come from the pieces of 8 or more faces of two sets no network was trained
 on (`scripts/rigid_parts_sweep.py`, docs/RESULTS.md "Rigid parts"): the 34 validation characters (0 A.D.
@@ -36,7 +38,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from .heat import LONE_FACE_SHARE, _lone_face_share, _welded_faces, weld_for_heat
+from .heat import LONE_FACE_SHARE, _lone_face_share, _soup_pieces, _welded_faces, weld_for_heat
 from .mesh import validate_mesh
 
 # A piece whose dominant bone carries at least this share of its (area-weighted) weight is rigid.
@@ -94,12 +96,11 @@ def mesh_pieces(vertices, faces, *, part_ids=None, weld=None) -> np.ndarray:
                 f"weld must be an (n,) = ({n},) array of this mesh's vertex indices, got {welded.dtype} "
                 f"{welded.shape}"
             )
-        welded = welded.astype(np.int64)
-    else:
-        _, welded = np.unique(keys, axis=0, return_inverse=True)
-        welded = welded.reshape(-1)
-        if len(F) and _lone_face_share(_welded_faces(F, welded), n) > LONE_FACE_SHARE:
-            welded, _, _ = weld_for_heat(V, F, part_ids=part_ids)
+        return _drifted_soup_pieces(F, welded.astype(np.int64))
+    _, welded = np.unique(keys, axis=0, return_inverse=True)
+    welded = welded.reshape(-1)
+    if len(F) and _lone_face_share(_welded_faces(F, welded), n) > LONE_FACE_SHARE:
+        return _drifted_soup_pieces(F, weld_for_heat(V, F, part_ids=part_ids)[0])
     # Graph over vertices: face edges plus an edge from every vertex to its weld representative.
     rows = np.concatenate([F[:, 0], F[:, 1], F[:, 2], np.arange(n)])
     cols = np.concatenate([F[:, 1], F[:, 2], F[:, 0], n + welded])
@@ -107,6 +108,28 @@ def mesh_pieces(vertices, faces, *, part_ids=None, weld=None) -> np.ndarray:
     graph = coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(size, size))
     _, labels = connected_components(graph, directed=False)
     _, first, pieces = np.unique(labels[:n], return_index=True, return_inverse=True)
+    rank = np.empty(len(first), np.int64)
+    rank[np.argsort(first)] = np.arange(len(first))  # number the pieces by their first vertex
+    return rank[pieces.reshape(-1)]
+
+
+def _drifted_soup_pieces(F: np.ndarray, representative: np.ndarray) -> np.ndarray:
+    """`mesh_pieces` of a soup welded again from drifted copies (`representative`: the vertex every vertex
+    is welded to): faces joined across every edge two or more welded faces share, so that pieces the weld
+    fused where they only touch part again at the shared vertices; pieces under heat's SOUP_PIECE_SHARE
+    of the faces join the neighbour they share most vertices with (`heat._soup_pieces`). A vertex in no
+    face that survives the weld is a piece of its own."""
+    n = len(representative)
+    welded = _welded_faces(F, representative)
+    used = np.unique(welded)
+    local = np.full(n, -1, np.int64)
+    local[used] = np.arange(len(used))
+    vertex_piece, _ = _soup_pieces(local[welded], len(used), across_every_shared_edge=True)
+    mine = local[representative]
+    keys = np.where(mine >= 0, vertex_piece[np.maximum(mine, 0)], -1)
+    alone = np.flatnonzero(keys < 0)
+    keys[alone] = (keys.max() + 1 if len(keys) else 0) + np.arange(len(alone))
+    _, first, pieces = np.unique(keys, return_index=True, return_inverse=True)
     rank = np.empty(len(first), np.int64)
     rank[np.argsort(first)] = np.arange(len(first))  # number the pieces by their first vertex
     return rank[pieces.reshape(-1)]

@@ -144,3 +144,17 @@ def test_a_drifted_soup_welds_back_into_its_pieces_and_its_prop_goes_rigid():
         rigid_part_weights(soup_V, soup_F, W, weld=representative[:-1])
     with pytest.raises(ValueError, match="weld must be"):
         mesh_pieces(soup_V, soup_F, weld=np.full(len(soup_V), len(soup_V)))
+
+
+def test_a_drifted_weld_that_fuses_a_helmet_to_the_head_still_gives_two_pieces():
+    # Two spheres 0.004 apart (a head and a helmet, tessellated differently), souped and jittered: the
+    # weld joins copies across the gap too, so the welded mesh is one connected piece, but the two
+    # surfaces share no edge, only vertices, and part there.
+    from test_heat import _drifted_soup, _two_touching_spheres
+
+    V, F = _two_touching_spheres()
+    on_head = np.arange(len(V)) < len(uv_sphere((0.0, 0.0, 0.0), 1.0)[0])
+    drifted, soup_F, source = _drifted_soup(V, F, 1e-3)
+    pieces = mesh_pieces(drifted, soup_F)
+    assert pieces.max() == 1
+    assert np.mean(pieces == (~on_head[source]).astype(int)) > 0.95  # piece 0: the head's first vertex
