@@ -9,6 +9,8 @@ import bpy
 import numpy as np
 import pytest
 
+import cagenet_engine
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -52,4 +54,4 @@ def test_rig_knight_example_writes_blend_and_picture(tmp_path, checkpoints):
     for obj in parts:
         assert any(m.type == "ARMATURE" and m.object == armature for m in obj.modifiers), obj.name
         counts = np.array([len(v.groups) for v in obj.data.vertices])
-        assert counts.min() >= 1 and counts.max() <= 4, obj.name
+        assert counts.min() >= 1 and counts.max() <= cagenet_engine.RIGGING_MAX_INFLUENCES, obj.name
