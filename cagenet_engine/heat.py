@@ -56,8 +56,9 @@ from .skeleton import Skeleton
 HEAT_SCALE = 4.0
 # Bumped whenever the weights this module computes change, so that stored heat weights (training's
 # `.heat.npy` beside each sample) are recomputed: 2 = with the visibility rule, 3 = soups welded
-# along matching edges first, 4 = one-sided visibility, 5 = a re-welded soup's pieces taken apart.
-HEAT_VERSION = 5
+# along matching edges first, 4 = one-sided visibility, 5 = a re-welded soup's pieces taken apart, 6 = a
+# soup's copies joined only where one of them still lies on an open edge.
+HEAT_VERSION = 6
 # Vertices closer than this fraction of the mesh's longest side are one vertex (Blender's Merge by
 # Distance default, 1e-4 m, is 5e-5 of a 2 m character).
 WELD_FRACTION = 1e-5
@@ -265,25 +266,52 @@ def _matching_edge_joins(V: np.ndarray, F: np.ndarray, radius: float, part_ids) 
     return np.stack([a[order], b[order]], axis=2).reshape(-1, 2)
 
 
+def _faces_by_vertex(F: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(face_start (n+1,), vertex_faces): vertex v's faces are vertex_faces[face_start[v]:face_start[v+1]]."""
+    corners = F.reshape(-1)
+    by_vertex = np.argsort(corners, kind="stable")
+    face_start = np.zeros(n + 1, np.int64)
+    np.cumsum(np.bincount(corners, minlength=n), out=face_start[1:])
+    return face_start, (by_vertex // 3).astype(np.int64)
+
+
+def _join(joins: np.ndarray, n: int, F: np.ndarray) -> np.ndarray:
+    """`_join_keeping_faces` of the vertex pairs `joins` over the faces F: (n,) root of every vertex."""
+    F = np.ascontiguousarray(F, np.int64)
+    face_start, vertex_faces = _faces_by_vertex(F, n)
+    joins = np.ascontiguousarray(joins, np.int64).reshape(-1, 2)
+    return _join_keeping_faces(joins, n, F, face_start, vertex_faces)
+
+
+def _with_open_edges(F: np.ndarray, n: int) -> np.ndarray:
+    """(n,) bool: vertices on an edge of exactly one face of F."""
+    edges = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    _, edge, uses = np.unique(edges, axis=0, return_inverse=True, return_counts=True)
+    on_open = np.zeros(n, bool)
+    on_open[edges[uses[edge.reshape(-1)] == 1].reshape(-1)] = True
+    return on_open
+
+
 def _weld_keeping_faces(V: np.ndarray, F: np.ndarray, radius: float, part_ids) -> np.ndarray:
     """(n,) int64 representative of every vertex of a soup whose copies of a vertex have drifted apart.
 
     Matching edges are joined first (`_matching_edge_joins`, up to SOUP_EDGE_FRACTION / SOUP_WELD_FRACTION
-    times `radius`), then any two vertices closer than `radius`, nearest first; a join that would put two
-    corners of one face into one vertex (collapsing the face) is skipped."""
+    times `radius`), then any two vertices closer than `radius`, nearest first, as long as one of the two
+    still lies on an open edge (a vertex whose fan the matching edges closed takes no more copies; its
+    near neighbours are other vertices); a join that would put two corners of one face into one vertex
+    (collapsing the face) is skipped."""
     n = len(V)
     pairs = cKDTree(V).query_pairs(radius, output_type="ndarray")
     if part_ids is not None and len(pairs):
         pairs = pairs[part_ids[pairs[:, 0]] == part_ids[pairs[:, 1]]]
     order = np.argsort(np.linalg.norm(V[pairs[:, 0]] - V[pairs[:, 1]], axis=1), kind="stable")
     edge_joins = _matching_edge_joins(V, F, SOUP_EDGE_FRACTION / SOUP_WELD_FRACTION * radius, part_ids)
-    corners = F.reshape(-1)
-    by_vertex = np.argsort(corners, kind="stable")
-    face_start = np.zeros(n + 1, np.int64)
-    np.cumsum(np.bincount(corners, minlength=n), out=face_start[1:])
-    vertex_faces = (by_vertex // 3).astype(np.int64)
-    joins = np.ascontiguousarray(np.concatenate([edge_joins, pairs[order].reshape(-1, 2)]), dtype=np.int64)
-    roots = _join_keeping_faces(joins, n, np.ascontiguousarray(F, np.int64), face_start, vertex_faces)
+    roots = _join(edge_joins, n, F)
+    joined_faces = roots[F]
+    on_open = _with_open_edges(joined_faces, n)
+    candidates = roots[pairs[order].reshape(-1, 2)]
+    candidates = candidates[(candidates[:, 0] != candidates[:, 1]) & on_open[candidates].any(axis=1)]
+    roots = _join(candidates, n, joined_faces)[roots]
     first = np.full(n, n, np.int64)
     np.minimum.at(first, roots, np.arange(n))
     return first[roots]

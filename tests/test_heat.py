@@ -143,6 +143,18 @@ def test_matching_edges_are_those_of_every_pair(monkeypatch, neighbours):
     np.testing.assert_array_equal(found, expected)
 
 
+@pytest.mark.parametrize("radius", [0.1, 0.2, 0.3])
+def test_copies_are_not_joined_to_vertices_whose_fans_matching_edges_closed(radius):
+    # A closed sphere, souped, its copies barely moved: the matching edges close every vertex's fan, so
+    # nearby vertices (the short edges near the poles are under 0.2 apart) must not be joined as well,
+    # however large the copies' weld distance; each welded vertex is the copies of one source vertex.
+    V, F = uv_sphere((0.0, 0.0, 0.0), 1.0)
+    drifted, soup_F, source = _drifted_soup(V, F, 1e-4)
+    representative = heat._weld_keeping_faces(drifted, soup_F, radius, None)
+    assert len(np.unique(representative)) == len(V)
+    assert (np.unique(np.stack([representative, source]), axis=1).shape[1]) == len(V)  # one source per set
+
+
 def test_soup_pieces_part_at_a_shared_vertex_and_take_in_crumbs():
     # two spheres glued at one vertex (A's top pole is B's bottom pole), and a one-face crumb hung on an
     # edge of A (that edge then has three faces)
@@ -163,12 +175,13 @@ def test_soup_pieces_part_at_a_shared_vertex_and_take_in_crumbs():
 
 
 def test_a_shell_fused_to_the_body_by_a_drifted_weld_still_sees_its_bone(monkeypatch):
-    """A helmet 0.004 over a head: welding the drifted soup joins copies across the two, and against that
-    fused piece the head would hide its bone from the helmet; the soup's own pieces keep them apart."""
+    """A helmet 0.004 over a head: welding the drifted soup (copies moved by 0.002 of the size) joins copies
+    across the two, and against that fused piece the head would hide its bone from the helmet; the soup's
+    own pieces keep them apart."""
     import cagenet_engine.heat as heat
 
     V, F = _two_touching_spheres()
-    drifted, soup_F, _ = _drifted_soup(V, F, 1e-3)
+    drifted, soup_F, _ = _drifted_soup(V, F, 2e-3)
     heads, tails = [[0.0, 0.0, -0.3], [0.0, 0.0, 6.0]], [[0.0, 0.0, 0.3], [0.0, 0.0, 7.0]]
     skeleton = Skeleton(["head", "far"], heads, tails, [-1, -1])
     _, info = bone_heat_weights(drifted, soup_F, skeleton, return_info=True)

@@ -146,15 +146,21 @@ def test_a_drifted_soup_welds_back_into_its_pieces_and_its_prop_goes_rigid():
         mesh_pieces(soup_V, soup_F, weld=np.full(len(soup_V), len(soup_V)))
 
 
-def test_a_drifted_weld_that_fuses_a_helmet_to_the_head_still_gives_two_pieces():
-    # Two spheres 0.004 apart (a head and a helmet, tessellated differently), souped and jittered: the
-    # weld joins copies across the gap too, so the welded mesh is one connected piece, but the two
-    # surfaces share no edge, only vertices, and part there.
-    from test_heat import _drifted_soup, _two_touching_spheres
-
-    V, F = _two_touching_spheres()
-    on_head = np.arange(len(V)) < len(uv_sphere((0.0, 0.0, 0.0), 1.0)[0])
-    drifted, soup_F, source = _drifted_soup(V, F, 1e-3)
-    pieces = mesh_pieces(drifted, soup_F)
+def test_pieces_that_a_drifted_weld_fused_at_a_vertex_part_again():
+    # Two boxes, souped: a weld that joins every vertex's copies and also one corner of the first box with
+    # the nearest corner of the second (as the copies' joins of a drifted soup do where two pieces touch)
+    # makes one connected piece; the pieces share no edge, so they part again at that vertex.
+    first, second = box(center=(0.0, 0.0, 0.0)), box(center=(1.001, 0.0, 0.0))
+    V, F = _join(first, second)
+    soup_V, soup_F = triangle_soup(V, F, flip_fraction=0.0)
+    source = F.reshape(-1)  # the source vertex of every soup vertex
+    _, first_copy = np.unique(source, return_index=True)
+    representative = first_copy[source]
+    a = np.argmax(V[: len(first[0])] @ [1.0, 0.0, 0.0])  # a corner of the first box at +x
+    b = len(first[0]) + np.argmin(np.linalg.norm(V[len(first[0]):] - V[a], axis=1))  # nearest of the second
+    representative[source == b] = first_copy[a]
+    on_second = source >= len(first[0])
+    pieces = mesh_pieces(soup_V, soup_F, weld=representative)
     assert pieces.max() == 1
-    assert np.mean(pieces == (~on_head[source]).astype(int)) > 0.95  # piece 0: the head's first vertex
+    apart = (source != a) & (source != b)
+    assert (pieces[apart] == on_second[apart]).all()
