@@ -13,7 +13,9 @@ vertices unweighted. Here:
 
 - vertices closer than WELD_FRACTION are one vertex (never across two parts); when that leaves most faces
   on their own (a soup whose copies of a vertex have drifted apart), faces are joined along matching edges,
-  then copies up to SOUP_WELD_FRACTION apart, nearest first, never two corners of one face;
+  then copies up to SOUP_WELD_FRACTION apart, nearest first, never two corners of one face, and only
+  where one of the two still lies on an open edge (validation's jittered soups 0.5806 to 0.5797, test's
+  0.2332 to 0.2316);
 - faces are oriented consistently over every welded piece, and each piece is turned so that its normals
   point away from the skeleton on average, whatever way the file had them: a flipped face reads like its
   neighbours, and a piece modelled inside out reads like the rest (on the validation characters this

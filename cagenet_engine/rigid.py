@@ -21,7 +21,8 @@ across every edge the welded faces share (`_drifted_soup_pieces`): the weld also
 pieces only touch (a helmet on a head), and those part again at the vertices they share; pieces under 1%
 of the faces join a neighbour. The 34 validation characters' jittered soups, L1 with Rigid Parts (and
 the add-on's clean-up): 0.581 with the lone triangles, 0.566 with the weld's connected pieces, 0.565 with
-these (test: 0.2332, 0.2329, 0.228). Joining only across edges of exactly two faces (bone heat's
+these (test: 0.2332, 0.2329, 0.228); 0.564 (test 0.227) once bone heat's weld
+kept the copies' joins to open edges. Joining only across edges of exactly two faces (bone heat's
 visibility pieces) splits bodies into stiff fragments (0.570, test 0.234: the Llama 0.082 to 0.123).
 
 The rule and its thresholds come from the pieces of 8 or more faces of two sets no network was trained
