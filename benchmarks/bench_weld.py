@@ -4,7 +4,7 @@
 
 A sphere of random points (its convex hull: F faces) becomes a soup, every corner its own vertex, and
 every corner moves by Gaussian noise of `--sigma` of the mesh's size (the evaluation's jittered soups:
-0.002). Side by side in one process: `heat._matching_edge_joins` (every edge offered its nearest few edges
+0.002). Side by side in one process: `weld._matching_edge_joins` (every edge offered its nearest few edges
 by midpoint first, every edge within the radius only where those cannot settle it) and the rule it
 replaced, every pair of edges within the radius offered at once (`every_pair_edge_joins` below, the
 engine's code before 2026-12-18's evening). Both must give the same joins; the script says whether they
@@ -23,7 +23,7 @@ import time
 import numpy as np
 from scipy.spatial import ConvexHull, cKDTree
 
-from cagenet_engine import heat
+from cagenet_engine import weld
 
 
 def every_pair_edge_joins(V, F, radius, part_ids=None):
@@ -31,7 +31,7 @@ def every_pair_edge_joins(V, F, radius, part_ids=None):
     edges = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]).astype(np.int64)
     middles = 0.5 * (V[edges[:, 0]] + V[edges[:, 1]])
     pairs = cKDTree(middles).query_pairs(radius, output_type="ndarray").astype(np.int64).reshape(-1, 2)
-    cost, swap, farther = heat._edge_pair_costs(V, edges, pairs[:, 0], pairs[:, 1])
+    cost, swap, farther = weld._edge_pair_costs(V, edges, pairs[:, 0], pairs[:, 1])
     keep = farther < radius
     if part_ids is not None:
         keep &= part_ids[edges[pairs[:, 0], 0]] == part_ids[edges[pairs[:, 1], 0]]
@@ -68,23 +68,23 @@ def main(argv=None):
     parser.add_argument("--faces", default="40000,200000", help="comma-separated face counts")
     parser.add_argument("--sigma", type=float, default=0.002, help="noise, as a share of the mesh's size")
     args = parser.parse_args(argv)
-    heat.weld_for_heat(*drifted_sphere_soup(200, args.sigma))  # compiles the numba join loop once
+    weld.weld_for_heat(*drifted_sphere_soup(200, args.sigma))  # compiles the numba join loop once
     print("| faces | every pair (s) | nearest first (s) | same joins | joins | weld_for_heat (s) |")
     print("|---|---|---|---|---|---|")
     for n_faces in (int(f) for f in args.faces.split(",")):
         V, F = drifted_sphere_soup(n_faces, args.sigma)
-        radius = heat.SOUP_EDGE_FRACTION * np.ptp(V, axis=0).max()
+        radius = weld.SOUP_EDGE_FRACTION * np.ptp(V, axis=0).max()
         start = time.perf_counter()
         reference = every_pair_edge_joins(V, F, radius)
         every_pair = time.perf_counter() - start
         start = time.perf_counter()
-        found = heat._matching_edge_joins(V, F, radius, None)
+        found = weld._matching_edge_joins(V, F, radius, None)
         nearest = time.perf_counter() - start
         same = found.shape == reference.shape and bool((found == reference).all())
         start = time.perf_counter()
-        heat.weld_for_heat(V, F)
-        weld = time.perf_counter() - start
-        row = (len(F), f"{every_pair:.2f}", f"{nearest:.2f}", same, len(found) // 2, f"{weld:.2f}")
+        weld.weld_for_heat(V, F)
+        weld_seconds = time.perf_counter() - start
+        row = (len(F), f"{every_pair:.2f}", f"{nearest:.2f}", same, len(found) // 2, f"{weld_seconds:.2f}")
         print("| " + " | ".join(str(cell) for cell in row) + " |", flush=True)
 
 

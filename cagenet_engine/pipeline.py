@@ -28,8 +28,7 @@ import numpy as np
 from .cage import build_cage
 from .checkpoint import CheckpointError, checkpoint_paths
 from .features import DEFAULT_RESOLUTION, volumetric_bone_distance
-from .heat import WELD_FRACTION as HEAT_WELD_FRACTION
-from .heat import bone_heat_weights, weld_for_heat
+from .heat import bone_heat_weights
 from .humanoid import humanoid_labels
 from .mesh import normalise_unit_box, validate_mesh
 from .mvc import CageBinding
@@ -46,6 +45,7 @@ from .operators import CageOperators
 from .rigid import rigid_part_weights
 from .skeleton import Skeleton
 from .specification import SEGMENT_LABELS
+from .weld import WELD_FRACTION, weld_for_heat
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
 DEFAULT_SKIN_CHECKPOINT = CHECKPOINT_DIR / "skin"
@@ -519,7 +519,7 @@ def skin_weights(
     rigid_info = {}
     if rigid_parts:
         # a drifted soup's pieces come from the weld bone heat made (Rigid Parts would make it again)
-        soup_weld = weld[0] if weld is not None and weld[2] > HEAT_WELD_FRACTION else None
+        soup_weld = weld[0] if weld is not None and weld[2] > WELD_FRACTION else None
         weights, pieces = rigid_part_weights(
             V_unit, F, weights, part_ids=ids, weld=soup_weld, return_pieces=True
         )
@@ -705,7 +705,7 @@ def _armature_segment(vertices, faces, skeleton, part_ids, progress):
     # humanoids 81.5% of faces right, against 80.5% with rigid pieces left out of the body, 81.5% without
     # Rigid Parts (the same on flipped soups)
     weld = weld_for_heat(V, F, part_ids=ids)
-    soup_weld = weld[0] if weld[2] > HEAT_WELD_FRACTION else None
+    soup_weld = weld[0] if weld[2] > WELD_FRACTION else None
     weights = bone_heat_weights(V, F, skeleton, part_ids=ids, weld=weld)
     weights = rigid_part_weights(V, F, weights, part_ids=ids, weld=soup_weld)
     stages.start("labels")

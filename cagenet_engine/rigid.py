@@ -4,7 +4,7 @@ Artists weight a sword, a helmet, a shield or a robot's plate to a single bone; 
 bend such a piece where it crosses a joint. `rigid_part_weights` finds the pieces of a mesh (connected
 components after welding vertices that share a position, so a triangle soup or split seams give back the
 pieces a modeller made; a soup whose copies of a vertex have drifted apart is welded as bone heat welds
-it, `heat.weld_for_heat`), judges a piece rigid when its predicted weight mass is concentrated on one
+it, `weld.weld_for_heat`), judges a piece rigid when its predicted weight mass is concentrated on one
 bone, and gives every vertex of a rigid piece that bone alone.
 
 How a piece is judged: it is rigid when it is small (its bounding box's longest side at most
@@ -39,8 +39,8 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from .heat import LONE_FACE_SHARE, _lone_face_share, _soup_pieces, _welded_faces, weld_for_heat
 from .mesh import validate_mesh
+from .weld import LONE_FACE_SHARE, lone_face_share, soup_pieces, weld_for_heat, welded_faces
 
 # A piece whose dominant bone carries at least this share of its (area-weighted) weight is rigid.
 RIGID_SHARE = 0.7
@@ -59,9 +59,9 @@ WELD_FRACTION = 1e-5
 def mesh_pieces(vertices, faces, *, part_ids=None, weld=None) -> np.ndarray:
     """(n,) int64 piece of every vertex: connected components of the faces after welding positions.
 
-    Vertices within WELD_FRACTION of each other are one; when that leaves more than heat's
+    Vertices within WELD_FRACTION of each other are one; when that leaves more than the weld's
     LONE_FACE_SHARE of the faces sharing no vertex (a soup whose copies of a vertex drifted apart), the
-    mesh is welded as bone heat welds it instead (`heat.weld_for_heat`).
+    mesh is welded as bone heat welds it instead (`weld.weld_for_heat`).
 
     Parameters
     ----------
@@ -100,7 +100,7 @@ def mesh_pieces(vertices, faces, *, part_ids=None, weld=None) -> np.ndarray:
         return _drifted_soup_pieces(F, welded.astype(np.int64))
     _, welded = np.unique(keys, axis=0, return_inverse=True)
     welded = welded.reshape(-1)
-    if len(F) and _lone_face_share(_welded_faces(F, welded), n) > LONE_FACE_SHARE:
+    if len(F) and lone_face_share(welded_faces(F, welded), n) > LONE_FACE_SHARE:
         return _drifted_soup_pieces(F, weld_for_heat(V, F, part_ids=part_ids)[0])
     # Graph over vertices: face edges plus an edge from every vertex to its weld representative.
     rows = np.concatenate([F[:, 0], F[:, 1], F[:, 2], np.arange(n)])
@@ -117,15 +117,15 @@ def mesh_pieces(vertices, faces, *, part_ids=None, weld=None) -> np.ndarray:
 def _drifted_soup_pieces(F: np.ndarray, representative: np.ndarray) -> np.ndarray:
     """`mesh_pieces` of a soup welded again from drifted copies (`representative`: the vertex every vertex
     is welded to): faces joined across every edge two or more welded faces share, so that pieces the weld
-    fused where they only touch part again at the shared vertices; pieces under heat's SOUP_PIECE_SHARE
-    of the faces join the neighbour they share most vertices with (`heat._soup_pieces`). A vertex in no
+    fused where they only touch part again at the shared vertices; pieces under the weld's SOUP_PIECE_SHARE
+    of the faces join the neighbour they share most vertices with (`weld.soup_pieces`). A vertex in no
     face that survives the weld is a piece of its own."""
     n = len(representative)
-    welded = _welded_faces(F, representative)
+    welded = welded_faces(F, representative)
     used = np.unique(welded)
     local = np.full(n, -1, np.int64)
     local[used] = np.arange(len(used))
-    vertex_piece, _ = _soup_pieces(local[welded], len(used), across_every_shared_edge=True)
+    vertex_piece, _ = soup_pieces(local[welded], len(used), across_every_shared_edge=True)
     mine = local[representative]
     keys = np.where(mine >= 0, vertex_piece[np.maximum(mine, 0)], -1)
     alone = np.flatnonzero(keys < 0)

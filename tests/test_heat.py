@@ -6,18 +6,17 @@ import pytest
 from test_pipeline import BONES, make_skeleton
 from wild_meshes import triangle_soup, uv_sphere
 
-from cagenet_engine import DEFAULT_SKIN_METHOD, SKIN_METHODS, bone_heat_weights, heat, skin_weights
-from cagenet_engine.heat import (
+from cagenet_engine import DEFAULT_SKIN_METHOD, SKIN_METHODS, bone_heat_weights, skin_weights, weld
+from cagenet_engine.heat import cut_small_weights, heat_distances
+from cagenet_engine.skeleton import Skeleton
+from cagenet_engine.weld import (
     SOUP_EDGE_FRACTION,
     SOUP_WELD_FRACTION,
     WELD_FRACTION,
     _matching_edge_joins,
-    _soup_pieces,
-    cut_small_weights,
-    heat_distances,
+    soup_pieces,
     weld_for_heat,
 )
-from cagenet_engine.skeleton import Skeleton
 
 
 @pytest.fixture(scope="module")
@@ -136,7 +135,7 @@ def test_matching_edges_are_those_of_every_pair(monkeypatch, neighbours):
     # noise large for this coarse sphere, so that an edge's nearest midpoints are often not its best match
     drifted, soup_F, _ = _drifted_soup(V, F, 2e-2, seed=7)
     radius = 0.2
-    monkeypatch.setattr(heat, "_EDGE_NEIGHBOURS", neighbours)
+    monkeypatch.setattr(weld, "_EDGE_NEIGHBOURS", neighbours)
     found = _matching_edge_joins(drifted, soup_F, radius, None)
     expected = _every_pair_edge_joins(drifted, soup_F, radius)
     assert len(expected) > 0.8 * 3 * len(soup_F)  # most edges do match
@@ -150,7 +149,7 @@ def test_copies_are_not_joined_to_vertices_whose_fans_matching_edges_closed(radi
     # however large the copies' weld distance; each welded vertex is the copies of one source vertex.
     V, F = uv_sphere((0.0, 0.0, 0.0), 1.0)
     drifted, soup_F, source = _drifted_soup(V, F, 1e-4)
-    representative = heat._weld_keeping_faces(drifted, soup_F, radius, None)
+    representative = weld._weld_keeping_faces(drifted, soup_F, radius, None)
     assert len(np.unique(representative)) == len(V)
     assert (np.unique(np.stack([representative, source]), axis=1).shape[1]) == len(V)  # one source per set
 
@@ -166,7 +165,7 @@ def test_soup_pieces_part_at_a_shared_vertex_and_take_in_crumbs():
     V = np.concatenate([a_V, b_V, [[2.0, 0.0, 0.0]]])
     crumb = [a_F[0, 0], a_F[0, 1], len(V) - 1]
     F = np.concatenate([a_F, b_index[b_F], [crumb]])
-    vertex_piece, face_piece = _soup_pieces(F, len(V))
+    vertex_piece, face_piece = soup_pieces(F, len(V))
     on_a, on_b = face_piece[: len(a_F)], face_piece[len(a_F): len(a_F) + len(b_F)]
     assert len(set(on_a)) == 1 and len(set(on_b)) == 1 and on_a[0] != on_b[0]
     assert face_piece[-1] == on_a[0]  # the crumb joined the piece it hangs on
@@ -187,7 +186,7 @@ def test_a_shell_fused_to_the_body_by_a_drifted_weld_still_sees_its_bone(monkeyp
     _, info = bone_heat_weights(drifted, soup_F, skeleton, return_info=True)
     assert info["weld_fraction"] == SOUP_WELD_FRACTION
     assert info["hidden_vertices"] < 0.05 * info["welded_vertices"]
-    monkeypatch.setattr(heat, "_soup_pieces", lambda F, n: None)  # the welded mesh's connected pieces
+    monkeypatch.setattr(heat, "soup_pieces", lambda F, n: None)  # the welded mesh's connected pieces
     _, fused = bone_heat_weights(drifted, soup_F, skeleton, return_info=True)
     assert fused["hidden_vertices"] > 0.2 * fused["welded_vertices"]
 
