@@ -1,0 +1,98 @@
+"""Bone heat and Automatic Weights with the two sets of bone tails a character cache holds, side by side.
+
+    .venv/bin/python benchmarks/bone_tails.py --subset test
+    .venv/bin/python benchmarks/bone_tails.py --subset validation --importers-only
+
+The evaluation (`training/evaluate.py`) gives every method the cache's skeleton, whose tails follow the
+child rule (`training.data.character.derive_tails`: a bone points at its child's head, a leaf continues
+its parent). In Blender a user's armature has the tails its importer made (`tails_imported` in the cache,
+read from Blender for .glb/.gltf/.fbx), and that is what Skin (`cagenet_addon.scene_io.armature_skeleton`)
+and Blender's own Automatic Weights use there. This prints, per character of a subset, L1 against the
+artists' weights of `skin_weights` with the add-on's defaults (Rigid Parts, at most 8 bones, weights under
+0.01 dropped) and of Automatic Weights after Merge by Distance, each with the child-rule tails and with
+the importer's. `--importers-only` keeps the characters Blender imported (.glb, .gltf, .fbx): the other
+sources' `tails_imported` are their loaders' guesses, not what a Blender user sees.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import bpy  # noqa: F401  (before the engine's pymeshlab: both ship libembree4)
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from cagenet_engine import (  # noqa: E402
+    RIGGING_MAX_INFLUENCES,
+    RIGGING_PRUNE_THRESHOLD,
+    Skeleton,
+    metrics,
+    skin_weights,
+)
+from training import baselines  # noqa: E402
+from training.data.character import _relink_parents, load_character  # noqa: E402
+from training.evaluation.measure import (  # noqa: E402
+    add_character_arguments,
+    artist_target,
+    make_variant,
+    split_characters,
+    variant_rng,
+)
+
+IMPORTED_BY_BLENDER = (".glb", ".gltf", ".fbx")
+
+
+def imported_skeleton(character, derived):
+    """The deform skeleton of `derived` (the child-rule one) with the importer's tails."""
+    keep = character.deform_bones()
+    parents = _relink_parents(character.parents, keep)
+    return Skeleton(list(derived.names), character.heads[keep], character.tails_imported[keep], parents)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    add_character_arguments(parser)
+    parser.add_argument("--importers-only", action="store_true", help="only .glb, .gltf and .fbx characters")
+    args = parser.parse_args(argv)
+    characters, _ = split_characters(args.cache, args.split, args.subset)
+    if args.importers_only:
+        characters = [c for c in characters if c[0].endswith(IMPORTED_BY_BLENDER)]
+    columns = ("ours, child rule", "AW, child rule", "ours, importer's", "AW, importer's")
+    print("| character | " + " | ".join(columns) + " |")
+    print("|---|" + "---|" * len(columns))
+    table = {name: [] for name in columns}
+    for relative_path, cache_file in characters:
+        character = load_character(cache_file)
+        derived, target = artist_target(character)
+        mesh = make_variant(character, "clean", variant_rng(relative_path, "clean", 0))
+        target = target[mesh.source_vertex]
+        row = []
+        for skeleton in (derived, imported_skeleton(character, derived)):
+            ours = skin_weights(
+                mesh.vertices, mesh.faces, skeleton, part_ids=mesh.part_ids, rigid_parts=True,
+                max_influences=RIGGING_MAX_INFLUENCES, prune_threshold=RIGGING_PRUNE_THRESHOLD,
+            )
+            row.append(metrics.skinning_metrics(ours.astype(np.float64), target)["l1"])
+            blender = baselines.automatic_weights(
+                mesh.vertices, mesh.faces, skeleton, merge_distance=baselines.BLENDER_MERGE_DISTANCE
+            )
+            totals = blender.weights.sum(axis=1, keepdims=True)
+            weights = np.divide(blender.weights, totals, out=np.zeros_like(blender.weights), where=totals > 0)
+            row.append(metrics.skinning_metrics(weights, target)["l1"])  # unweighted rows count 1
+        for name, value in zip(columns, row, strict=True):
+            table[name].append(value)
+        print(f"| {relative_path} | " + " | ".join(f"{v:.3f}" for v in row) + " |", flush=True)
+    means = [float(np.mean(table[name])) for name in columns]
+    print(f"| mean of {len(characters)} | " + " | ".join(f"**{m:.3f}**" for m in means) + " |")
+    for tails in ("child rule", "importer's"):
+        lower = sum(a < b for a, b in zip(table[f"ours, {tails}"], table[f"AW, {tails}"], strict=True))
+        print(f"ours lower than Automatic Weights with the {tails} tails on {lower} of {len(characters)}")
+
+
+if __name__ == "__main__":
+    main()
