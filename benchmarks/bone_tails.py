@@ -10,8 +10,9 @@ read from Blender for .glb/.gltf/.fbx), and that is what Skin (`cagenet_addon.sc
 and Blender's own Automatic Weights use there. This prints, per character of a subset, L1 against the
 artists' weights of `skin_weights` with the add-on's defaults (Rigid Parts, at most 8 bones, weights under
 0.01 dropped) and of Automatic Weights after Merge by Distance, each with the child-rule tails and with
-the importer's. `--importers-only` keeps the characters Blender imported (.glb, .gltf, .fbx): the other
-sources' `tails_imported` are their loaders' guesses, not what a Blender user sees.
+the importer's, and ours as Skin runs it (the importer's tails, repaired by `repair_tails` where they
+are not the armature's chains). `--importers-only` keeps the characters Blender imported (.glb, .gltf,
+.fbx): the other sources' `tails_imported` are their loaders' guesses, not what a Blender user sees.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from cagenet_engine import (  # noqa: E402
     RIGGING_PRUNE_THRESHOLD,
     Skeleton,
     metrics,
+    repair_tails,
     skin_weights,
 )
 from training import baselines  # noqa: E402
@@ -62,7 +64,9 @@ def main(argv=None):
     characters, _ = split_characters(args.cache, args.split, args.subset)
     if args.importers_only:
         characters = [c for c in characters if c[0].endswith(IMPORTED_BY_BLENDER)]
-    columns = ("ours, child rule", "AW, child rule", "ours, importer's", "AW, importer's")
+    columns = (
+        "ours, child rule", "AW, child rule", "ours, importer's", "AW, importer's", "ours, as Skin runs"
+    )
     print("| character | " + " | ".join(columns) + " |")
     print("|---|" + "---|" * len(columns))
     table = {name: [] for name in columns}
@@ -84,14 +88,22 @@ def main(argv=None):
             totals = blender.weights.sum(axis=1, keepdims=True)
             weights = np.divide(blender.weights, totals, out=np.zeros_like(blender.weights), where=totals > 0)
             row.append(metrics.skinning_metrics(weights, target)["l1"])  # unweighted rows count 1
+        # what Skin does with the importer's tails: keeps them, or repairs them when they are not the chains
+        repaired, _ = repair_tails(imported_skeleton(character, derived))
+        ours = skin_weights(
+            mesh.vertices, mesh.faces, repaired, part_ids=mesh.part_ids, rigid_parts=True,
+            max_influences=RIGGING_MAX_INFLUENCES, prune_threshold=RIGGING_PRUNE_THRESHOLD,
+        )
+        row.append(metrics.skinning_metrics(ours.astype(np.float64), target)["l1"])
         for name, value in zip(columns, row, strict=True):
             table[name].append(value)
         print(f"| {relative_path} | " + " | ".join(f"{v:.3f}" for v in row) + " |", flush=True)
     means = [float(np.mean(table[name])) for name in columns]
     print(f"| mean of {len(characters)} | " + " | ".join(f"**{m:.3f}**" for m in means) + " |")
-    for tails in ("child rule", "importer's"):
-        lower = sum(a < b for a, b in zip(table[f"ours, {tails}"], table[f"AW, {tails}"], strict=True))
-        print(f"ours lower than Automatic Weights with the {tails} tails on {lower} of {len(characters)}")
+    for ours, blender in (("ours, child rule", "AW, child rule"), ("ours, importer's", "AW, importer's"),
+                          ("ours, as Skin runs", "AW, importer's")):
+        lower = sum(a < b for a, b in zip(table[ours], table[blender], strict=True))
+        print(f"{ours} lower than {blender} on {lower} of {len(characters)}")
 
 
 if __name__ == "__main__":

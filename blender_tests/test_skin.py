@@ -527,3 +527,37 @@ def test_rigid_parts_by_default_give_each_eye_one_bone_and_the_option_turns_it_o
     assert bpy.ops.object.cagenet_skin() == {"FINISHED"}
     _, counts = bone_weights(eyes)
     assert counts.max() > 1
+
+
+def test_made_up_bone_tails_are_repaired_and_said_so(capfd):
+    # As Blender's glTF importer leaves an armature: every tail made up, pointing across its chain (+Y, a
+    # tenth of a unit), none at its child's head. Skin uses child-rule tails instead and says so.
+    across = {
+        name: (head, (head[0], head[1] + 0.1, head[2]), parent, deform)
+        for name, (head, _, parent, deform) in rigs.CHARACTER_BONES.items()
+    }
+    armature, meshes = rigs.make_character(bones=across)
+    settings = settings_from_context(bpy.context)
+    run = core.prepare_skin(armature, meshes, settings)
+    made_up = np.array(run.tails)
+    run.compute()
+    assert any("do not follow its bone chains" in w for w in run.report.warnings)
+    skeleton = cagenet_engine.Skeleton(run.names, run.heads, made_up, run.parents)
+    repaired, changed = cagenet_engine.repair_tails(skeleton)
+    assert changed and not np.allclose(repaired.tails, made_up)
+    np.testing.assert_allclose(run.tails, repaired.tails)
+    expected = cagenet_engine.skin_weights(
+        run.merged.vertices, run.merged.faces, repaired, part_ids=run.merged.part_ids,
+        max_influences=settings.max_influences, prune_threshold=settings.prune_threshold,
+        rigid_parts=settings.rigid_parts,
+    )
+    np.testing.assert_allclose(run.weights, expected, rtol=0.0, atol=1e-6)
+    # the armature itself keeps the tails it had
+    bone = armature.data.bones["thigh.L"]
+    offset = np.array(bone.tail_local) - np.array(bone.head_local)
+    np.testing.assert_allclose(offset, [0.0, 0.1, 0.0], atol=1e-6)
+    # the same armature with its tails on its chains (the fixture's) is used as it is
+    armature_ok, meshes_ok = rigs.make_character(location=(5.0, 0.0, 0.0))
+    run_ok = core.prepare_skin(armature_ok, meshes_ok, settings)
+    run_ok.compute()
+    assert not any("do not follow its bone chains" in w for w in run_ok.report.warnings)

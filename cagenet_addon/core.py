@@ -361,6 +361,15 @@ def kept_skeleton(names, heads, tails, parents, keep):
     return cagenet_engine.Skeleton(kept_names, heads[keep], tails[keep], without_bones(parents, keep))
 
 
+def tails_repaired_warning(armature_name):
+    """The warning that Skin or Segment used bone tails of its own (`cagenet_engine.repair_tails`)."""
+    return (
+        f"The bone tails of '{armature_name}' do not follow its bone chains (glTF files store no tails, and "
+        "Blender's importer makes them up), so bone heat used tails pointing at each bone's child instead; "
+        "the armature itself is unchanged"
+    )
+
+
 def bones_outside_warning(names, deform_only):
     """The one warning naming the bones that lie outside the mesh and got no weight."""
     shown = ", ".join(f"'{name}'" for name in names[:8]) + (
@@ -505,6 +514,10 @@ class SkinRun:
         settings, merged = self.settings, self.merged
         self.fill = None
         skeleton = cagenet_engine.Skeleton(self.names, self.heads, self.tails, self.parents)
+        skeleton, repaired = cagenet_engine.repair_tails(skeleton)
+        if repaired:
+            self.tails = np.array(skeleton.tails)
+            self.report.warnings.append(tails_repaired_warning(self.armature.name))
         # Refuses an armature that is not in the mesh's frame; a few bones outside the mesh are dropped.
         outside = cagenet_engine.bones_outside_mesh(merged.vertices, skeleton)
         keep = ~outside
@@ -728,6 +741,10 @@ class SegmentRun:
         names, heads, tails, parents = self.bones
         try:
             skeleton = cagenet_engine.Skeleton(names, heads, tails, parents)
+            skeleton, repaired = cagenet_engine.repair_tails(skeleton)
+            tails = np.array(skeleton.tails)
+            if repaired:
+                self.report.warnings.append(tails_repaired_warning(self.armature_name))
             outside = cagenet_engine.bones_outside_mesh(self.merged.vertices, skeleton)
         except ValueError as error:
             self.report.warnings.append(armature_not_used(self.armature_name, str(error)))

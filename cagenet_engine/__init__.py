@@ -50,6 +50,8 @@ _EXPORTS = {
     "SKIN_METHODS": "pipeline",
     "DEFAULT_SKIN_METHOD": "pipeline",
     "mesh_pieces": "rigid",
+    "chain_tails": "skeleton",
+    "repair_tails": "skeleton",
     "RIGGING_MAX_INFLUENCES": "pipeline",
     "RIGGING_PRUNE_THRESHOLD": "pipeline",
     "skinning_metrics": "metrics",

@@ -163,6 +163,91 @@ class Skeleton:
         return cls(data["names"], data["heads"], data["tails"], data["parents"])
 
 
+# A bone with one child "ends at it" when its tail lies within this share of the head-to-child-head
+# distance of the child's head. An armature whose bones with one child mostly do not (fewer than
+# TAILS_ON_CHAINS of them) has tails that are not its chains: glTF stores no tails, and Blender's importer
+# makes some up (the Khronos Fox's point across its chains, the Godot robot's run 3 to 4 times past their
+# child). Among the 30 test and validation characters Blender imported, the three with made-up tails end
+# 0% of such bones at their child, every other 83% to 100%.
+CHAIN_GAP = 0.1
+TAILS_ON_CHAINS = 0.5
+
+
+def chain_tails(heads, tails, parents, *, min_length=1e-6) -> tuple[np.ndarray, np.ndarray]:
+    """Bone tails by the child rule: (tails (B,3) float64, derived (B,) bool).
+
+    heads, tails : (B,3) float; parents : (B,) int, -1 for a root.
+    One child: its head. Several: the head plus the mean offset of their heads. A leaf: its head plus its
+    parent's (new) bone vector. Roots without children, and bones the rule would make shorter than
+    `min_length` times the skeleton's size, keep the given tail (`derived` False).
+    """
+    heads = np.asarray(heads, dtype=np.float64)
+    given = np.asarray(tails, dtype=np.float64)
+    parents = np.asarray(parents, dtype=np.int64)
+    n_bones = len(heads)
+    children = [[] for _ in range(n_bones)]
+    for bone, parent in enumerate(parents):
+        if parent >= 0:
+            children[parent].append(bone)
+    size = float(np.ptp(np.vstack([heads, given]), axis=0).max()) or 1.0
+    out = given.copy()
+    derived = np.zeros(n_bones, dtype=bool)
+    for bone in range(n_bones):
+        if children[bone]:
+            offset = (heads[children[bone]] - heads[bone]).mean(axis=0)
+            if np.linalg.norm(offset) > min_length * size:
+                out[bone] = heads[bone] + offset
+                derived[bone] = True
+    for bone in _topological_order(parents):
+        parent = parents[bone]
+        if not children[bone] and parent >= 0:
+            vector = out[parent] - heads[parent]
+            if np.linalg.norm(vector) > min_length * size:
+                out[bone] = heads[bone] + vector
+                derived[bone] = True
+    return out, derived
+
+
+def _topological_order(parents) -> list:
+    """Bone indices with every parent before its children."""
+    depth = np.zeros(len(parents), dtype=np.int64)
+    for bone in range(len(parents)):
+        parent, steps = parents[bone], 0
+        while parent >= 0 and steps <= len(parents):
+            parent, steps = parents[parent], steps + 1
+        depth[bone] = steps
+    return [int(b) for b in np.argsort(depth, kind="stable")]
+
+
+def tails_follow_chains(skeleton: "Skeleton") -> bool:
+    """Whether at least TAILS_ON_CHAINS of the bones with exactly one child end at that child's head
+    (within CHAIN_GAP of the distance between the two heads); True when no bone has exactly one child."""
+    counts = np.bincount(skeleton.parents[skeleton.parents >= 0], minlength=skeleton.n_bones)
+    single = np.flatnonzero(counts == 1)
+    if not single.size:
+        return True
+    child = np.array([int(np.flatnonzero(skeleton.parents == b)[0]) for b in single])
+    reach = np.linalg.norm(skeleton.heads[child] - skeleton.heads[single], axis=1)
+    gap = np.linalg.norm(skeleton.tails[single] - skeleton.heads[child], axis=1)
+    return bool(np.mean(gap <= CHAIN_GAP * reach) >= TAILS_ON_CHAINS)
+
+
+def repair_tails(skeleton: "Skeleton") -> tuple["Skeleton", bool]:
+    """(skeleton, repaired): the skeleton as given when its tails follow its chains (`tails_follow_chains`),
+    else the same bones with every tail by the child rule (`chain_tails`) and True.
+
+    Bone heat measures distances to the bone segments, so made-up tails move every weight: on the test Fox
+    (glTF) bone heat is at L1 1.06 from the artists' weights with the tails Blender's importer gave it, and
+    0.55 with these (benchmarks/bone_tails.py).
+    """
+    if not isinstance(skeleton, Skeleton):
+        raise ValueError(f"skeleton must be a cagenet_engine.Skeleton, got {type(skeleton).__name__}")
+    if tails_follow_chains(skeleton):
+        return skeleton, False
+    tails, _ = chain_tails(skeleton.heads, skeleton.tails, skeleton.parents)
+    return Skeleton(list(skeleton.names), skeleton.heads, tails, skeleton.parents), True
+
+
 def _as_points(points) -> np.ndarray:
     P = np.asarray(points, dtype=np.float64)
     if P.ndim != 2 or P.shape[1] != 3:

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from cagenet_engine.mesh import normalise_unit_box
-from cagenet_engine.skeleton import Skeleton
+from cagenet_engine.skeleton import Skeleton, chain_tails, repair_tails
 
 NAMES = ["hips", "spine", "head", "arm.L", "arm.R"]
 HEADS = np.array([[0, 0, 0], [0, 0, 1], [0, 0, 2], [0, 0, 1.5], [0, 0, 1.5]], dtype=float)
@@ -111,3 +111,53 @@ def test_dict_round_trip():
     np.testing.assert_array_equal(again.parents, skeleton.parents)
     with pytest.raises(ValueError, match="missing keys"):
         Skeleton.from_dict({"names": ["a"]})
+
+
+def _chain_skeleton(tails_across=False):
+    """A root with a spine of three bones and two two-bone arms: tails at the child heads, or (as
+    Blender's glTF importer makes them) all pointing +Y, across the chains."""
+    heads = np.array([
+        [0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, 2.0],  # spine
+        [0.5, 0.0, 2.0], [1.0, 0.0, 2.0],  # left arm
+        [-0.5, 0.0, 2.0], [-1.0, 0.0, 2.0],  # right arm
+    ])
+    parents = [-1, 0, 1, 2, 3, 2, 5]
+    tails, _ = chain_tails(heads, heads + [0.0, 0.0, 0.5], parents)
+    if tails_across:
+        tails = heads + [0.0, 0.3, 0.0]
+    names = ["hips", "spine", "chest", "arm.L", "hand.L", "arm.R", "hand.R"]
+    return Skeleton(names, heads, tails, parents)
+
+
+def test_chain_tails_point_at_the_child_and_leaves_continue_their_parent():
+    skeleton = _chain_skeleton()
+    np.testing.assert_allclose(skeleton.tails[0], [0.0, 0.0, 1.0])  # one child: its head
+    # several children: the mean of their offsets, here zero (the arms go both ways), so the given tail stays
+    np.testing.assert_allclose(skeleton.tails[2], [0.0, 0.0, 2.5])
+    np.testing.assert_allclose(skeleton.tails[4], [1.5, 0.0, 2.0])  # a leaf: its parent's vector
+    np.testing.assert_allclose(skeleton.tails[6], [-1.5, 0.0, 2.0])
+
+
+def test_repair_tails_keeps_tails_on_the_chains_and_rebuilds_made_up_ones():
+    on_chains = _chain_skeleton()
+    same, repaired = repair_tails(on_chains)
+    assert same is on_chains and not repaired
+    across = _chain_skeleton(tails_across=True)
+    fixed, repaired = repair_tails(across)
+    assert repaired
+    np.testing.assert_allclose(fixed.tails, chain_tails(across.heads, across.tails, across.parents)[0])
+    rebuilt = [0, 1, 3, 4, 5, 6]  # the chest's children balance out: it keeps the tail it had
+    np.testing.assert_allclose(fixed.tails[rebuilt], on_chains.tails[rebuilt])
+    np.testing.assert_array_equal(fixed.heads, across.heads)
+    assert fixed.names == across.names and (fixed.parents == across.parents).all()
+    # half of the bones with one child ending at it is enough
+    tails = np.array(across.tails)
+    tails[[0, 1]] = on_chains.tails[[0, 1]]  # hips and spine end at their child; the arms' bones do not
+    half = Skeleton(list(across.names), across.heads, tails, across.parents)
+    assert repair_tails(half) == (half, False)
+    # no bone with exactly one child: nothing to judge the tails by
+    star = Skeleton(["a", "b", "c"], np.zeros((3, 3)) + [[0, 0, 0], [1, 0, 0], [-1, 0, 0]],
+                    [[0, 0, 1], [1, 1, 0], [-1, 1, 0]], [-1, 0, 0])
+    assert repair_tails(star) == (star, False)
+    with pytest.raises(ValueError, match="cagenet_engine.Skeleton"):
+        repair_tails({"names": []})

@@ -205,47 +205,12 @@ def signed_volume(vertices, faces):
 
 
 def derive_tails(heads, tails_imported, parents, min_length=1e-6):
-    """Bone tails by the child rule.
+    """Bone tails by the child rule: the engine's `chain_tails` (one child: its head; several: the head
+    plus the mean offset of theirs; a leaf continues its parent). Returns tails (B,3) float64 and derived
+    (B,) bool."""
+    from cagenet_engine import chain_tails
 
-    heads, tails_imported : (B,3) float64; parents : (B,) int64.
-    One child: its head. Several: head + mean offset of their heads. Leaf: head + the parent's
-    (derived) bone vector. Roots without children, and rules giving a bone shorter than `min_length`
-    times the skeleton size, keep the importer's tail.
-    Returns tails (B,3) float64 and derived (B,) bool.
-    """
-    n_bones = len(heads)
-    children = [[] for _ in range(n_bones)]
-    for bone, parent in enumerate(parents):
-        if parent >= 0:
-            children[parent].append(bone)
-    size = float(np.ptp(np.vstack([heads, tails_imported]), axis=0).max()) or 1.0
-    tails = tails_imported.astype(np.float64).copy()
-    derived = np.zeros(n_bones, dtype=bool)
-    for bone in range(n_bones):
-        if children[bone]:
-            offset = (heads[children[bone]] - heads[bone]).mean(axis=0)
-            if np.linalg.norm(offset) > min_length * size:
-                tails[bone] = heads[bone] + offset
-                derived[bone] = True
-    for bone in _topological_order(parents):
-        parent = parents[bone]
-        if not children[bone] and parent >= 0:
-            vector = tails[parent] - heads[parent]
-            if np.linalg.norm(vector) > min_length * size:
-                tails[bone] = heads[bone] + vector
-                derived[bone] = True
-    return tails, derived
-
-
-def _topological_order(parents):
-    """Bone indices with every parent before its children."""
-    depth = np.zeros(len(parents), dtype=np.int64)
-    for bone in range(len(parents)):
-        parent, steps = parents[bone], 0
-        while parent >= 0 and steps <= len(parents):
-            parent, steps = parents[parent], steps + 1
-        depth[bone] = steps
-    return [int(b) for b in np.argsort(depth, kind="stable")]
+    return chain_tails(heads, tails_imported, parents, min_length=min_length)
 
 
 def _relink_parents(parents, keep):
