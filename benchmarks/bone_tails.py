@@ -54,16 +54,29 @@ def imported_skeleton(character, derived):
     return Skeleton(list(derived.names), character.heads[keep], character.tails_imported[keep], parents)
 
 
+def _repaired(character):
+    """Whether Skin repairs this character's importer's tails (`repair_tails`)."""
+    derived, _ = artist_target(character)
+    return repair_tails(imported_skeleton(character, derived))[1]
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     add_character_arguments(parser)
     parser.add_argument("--importers-only", action="store_true", help="only .glb, .gltf and .fbx characters")
+    parser.add_argument(
+        "--repaired-only", action="store_true",
+        help="only characters whose importer's tails Skin repairs (with --subset all: every such file of the "
+        "shared folder; bone heat learns nothing, so the training characters measure it as well)",
+    )
     args = parser.parse_args(argv)
     characters, _ = split_characters(args.cache, args.split, args.subset)
     if args.importers_only:
         characters = [c for c in characters if c[0].endswith(IMPORTED_BY_BLENDER)]
+    if args.repaired_only:
+        characters = [c for c in characters if _repaired(load_character(c[1]))]
     columns = (
         "ours, child rule", "AW, child rule", "ours, importer's", "AW, importer's", "ours, as Skin runs"
     )
