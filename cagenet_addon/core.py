@@ -361,13 +361,20 @@ def kept_skeleton(names, heads, tails, parents, keep):
     return cagenet_engine.Skeleton(kept_names, heads[keep], tails[keep], without_bones(parents, keep))
 
 
-def tails_repaired_warning(armature_name):
-    """The warning that Skin or Segment used bone tails of its own (`cagenet_engine.repair_tails`)."""
-    return (
-        f"The bone tails of '{armature_name}' do not follow its bone chains (glTF files store no tails, and "
-        "Blender's importer makes them up), so bone heat used tails pointing at each bone's child instead; "
-        "the armature itself is unchanged"
-    )
+def repaired_skeleton(names, heads, tails, parents, armature_name, report):
+    """cagenet_engine.Skeleton of the bones read, its tails repaired where the importer made them up
+    (`cagenet_engine.repair_tails`; glTF files store no tails), with a warning in `report` when they were.
+    The armature itself is not changed."""
+    import cagenet_engine
+
+    skeleton, repaired = cagenet_engine.repair_tails(cagenet_engine.Skeleton(names, heads, tails, parents))
+    if repaired:
+        report.warnings.append(
+            f"The bone tails of '{armature_name}' do not follow its bone chains (glTF files store no tails, "
+            "and Blender's importer makes them up), so bone heat used tails pointing at each bone's child "
+            "instead; the armature itself is unchanged"
+        )
+    return skeleton
 
 
 def bones_outside_warning(names, deform_only):
@@ -513,11 +520,10 @@ class SkinRun:
         self.clock("checking bones", 0.0)
         settings, merged = self.settings, self.merged
         self.fill = None
-        skeleton = cagenet_engine.Skeleton(self.names, self.heads, self.tails, self.parents)
-        skeleton, repaired = cagenet_engine.repair_tails(skeleton)
-        if repaired:
-            self.tails = np.array(skeleton.tails)
-            self.report.warnings.append(tails_repaired_warning(self.armature.name))
+        skeleton = repaired_skeleton(
+            self.names, self.heads, self.tails, self.parents, self.armature.name, self.report
+        )
+        self.tails = np.array(skeleton.tails)
         # Refuses an armature that is not in the mesh's frame; a few bones outside the mesh are dropped.
         outside = cagenet_engine.bones_outside_mesh(merged.vertices, skeleton)
         keep = ~outside
@@ -740,11 +746,8 @@ class SegmentRun:
         self.clock("checking bones", 0.0)
         names, heads, tails, parents = self.bones
         try:
-            skeleton = cagenet_engine.Skeleton(names, heads, tails, parents)
-            skeleton, repaired = cagenet_engine.repair_tails(skeleton)
+            skeleton = repaired_skeleton(names, heads, tails, parents, self.armature_name, self.report)
             tails = np.array(skeleton.tails)
-            if repaired:
-                self.report.warnings.append(tails_repaired_warning(self.armature_name))
             outside = cagenet_engine.bones_outside_mesh(self.merged.vertices, skeleton)
         except ValueError as error:
             self.report.warnings.append(armature_not_used(self.armature_name, str(error)))
