@@ -54,10 +54,23 @@ def imported_skeleton(character, derived):
     return Skeleton(list(derived.names), character.heads[keep], character.tails_imported[keep], parents)
 
 
-def _repaired(character):
-    """Whether Skin repairs this character's importer's tails (`repair_tails`)."""
-    derived, _ = artist_target(character)
-    return repair_tails(imported_skeleton(character, derived))[1]
+def ours_l1(mesh, skeleton, target):
+    """L1 of `skin_weights` with the add-on's defaults (Rigid Parts, the clean-up) against `target`."""
+    weights = skin_weights(
+        mesh.vertices, mesh.faces, skeleton, part_ids=mesh.part_ids, rigid_parts=True,
+        max_influences=RIGGING_MAX_INFLUENCES, prune_threshold=RIGGING_PRUNE_THRESHOLD,
+    )
+    return metrics.skinning_metrics(weights.astype(np.float64), target)["l1"]
+
+
+def blender_l1(mesh, skeleton, target):
+    """L1 of Automatic Weights after Merge by Distance against `target` (unweighted rows count 1)."""
+    blender = baselines.automatic_weights(
+        mesh.vertices, mesh.faces, skeleton, merge_distance=baselines.BLENDER_MERGE_DISTANCE
+    )
+    totals = blender.weights.sum(axis=1, keepdims=True)
+    weights = np.divide(blender.weights, totals, out=np.zeros_like(blender.weights), where=totals > 0)
+    return metrics.skinning_metrics(weights, target)["l1"]
 
 
 def main(argv=None):
@@ -75,8 +88,6 @@ def main(argv=None):
     characters, _ = split_characters(args.cache, args.split, args.subset)
     if args.importers_only:
         characters = [c for c in characters if c[0].endswith(IMPORTED_BY_BLENDER)]
-    if args.repaired_only:
-        characters = [c for c in characters if _repaired(load_character(c[1]))]
     columns = (
         "ours, child rule", "AW, child rule", "ours, importer's", "AW, importer's", "ours, as Skin runs"
     )
@@ -86,37 +97,29 @@ def main(argv=None):
     for relative_path, cache_file in characters:
         character = load_character(cache_file)
         derived, target = artist_target(character)
+        imported = imported_skeleton(character, derived)
+        # what Skin does with the importer's tails: keeps them, or repairs them when they are not the chains
+        as_skin_runs, repaired = repair_tails(imported)
+        if args.repaired_only and not repaired:
+            continue
         mesh = make_variant(character, "clean", variant_rng(relative_path, "clean", 0))
         target = target[mesh.source_vertex]
-        row = []
-        for skeleton in (derived, imported_skeleton(character, derived)):
-            ours = skin_weights(
-                mesh.vertices, mesh.faces, skeleton, part_ids=mesh.part_ids, rigid_parts=True,
-                max_influences=RIGGING_MAX_INFLUENCES, prune_threshold=RIGGING_PRUNE_THRESHOLD,
-            )
-            row.append(metrics.skinning_metrics(ours.astype(np.float64), target)["l1"])
-            blender = baselines.automatic_weights(
-                mesh.vertices, mesh.faces, skeleton, merge_distance=baselines.BLENDER_MERGE_DISTANCE
-            )
-            totals = blender.weights.sum(axis=1, keepdims=True)
-            weights = np.divide(blender.weights, totals, out=np.zeros_like(blender.weights), where=totals > 0)
-            row.append(metrics.skinning_metrics(weights, target)["l1"])  # unweighted rows count 1
-        # what Skin does with the importer's tails: keeps them, or repairs them when they are not the chains
-        repaired, _ = repair_tails(imported_skeleton(character, derived))
-        ours = skin_weights(
-            mesh.vertices, mesh.faces, repaired, part_ids=mesh.part_ids, rigid_parts=True,
-            max_influences=RIGGING_MAX_INFLUENCES, prune_threshold=RIGGING_PRUNE_THRESHOLD,
-        )
-        row.append(metrics.skinning_metrics(ours.astype(np.float64), target)["l1"])
+
+        row = [
+            ours_l1(mesh, derived, target), blender_l1(mesh, derived, target),
+            ours_l1(mesh, imported, target), blender_l1(mesh, imported, target),
+        ]
+        row.append(ours_l1(mesh, as_skin_runs, target) if repaired else row[2])
         for name, value in zip(columns, row, strict=True):
             table[name].append(value)
         print(f"| {relative_path} | " + " | ".join(f"{v:.3f}" for v in row) + " |", flush=True)
+    measured = len(table[columns[0]])
     means = [float(np.mean(table[name])) for name in columns]
-    print(f"| mean of {len(characters)} | " + " | ".join(f"**{m:.3f}**" for m in means) + " |")
+    print(f"| mean of {measured} | " + " | ".join(f"**{m:.3f}**" for m in means) + " |")
     for ours, blender in (("ours, child rule", "AW, child rule"), ("ours, importer's", "AW, importer's"),
                           ("ours, as Skin runs", "AW, importer's")):
         lower = sum(a < b for a, b in zip(table[ours], table[blender], strict=True))
-        print(f"{ours} lower than {blender} on {lower} of {len(characters)}")
+        print(f"{ours} lower than {blender} on {lower} of {measured}")
 
 
 if __name__ == "__main__":

@@ -45,7 +45,7 @@ from .operators import CageOperators
 from .rigid import rigid_part_weights
 from .skeleton import Skeleton
 from .specification import SEGMENT_LABELS
-from .weld import WELD_FRACTION, weld_for_heat
+from .weld import weld_for_heat
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
 DEFAULT_SKIN_CHECKPOINT = CHECKPOINT_DIR / "skin"
@@ -519,10 +519,7 @@ def skin_weights(
     rigid_info = {}
     if rigid_parts:
         # a drifted soup's pieces come from the weld bone heat made (Rigid Parts would make it again)
-        soup_weld = weld[0] if weld is not None and weld[2] > WELD_FRACTION else None
-        weights, pieces = rigid_part_weights(
-            V_unit, F, weights, part_ids=ids, weld=soup_weld, return_pieces=True
-        )
+        weights, pieces = rigid_part_weights(V_unit, F, weights, part_ids=ids, weld=weld, return_pieces=True)
         rigid_info = {"pieces": int(pieces["rigid"].size), "rigid_pieces": int(pieces["rigid"].sum())}
     weights = limit_influences(
         weights, max_influences=max_influences, prune_threshold=prune_threshold
@@ -705,9 +702,8 @@ def _armature_segment(vertices, faces, skeleton, part_ids, progress):
     # humanoids 81.5% of faces right, against 80.5% with rigid pieces left out of the body, 81.5% without
     # Rigid Parts (the same on flipped soups)
     weld = weld_for_heat(V, F, part_ids=ids)
-    soup_weld = weld[0] if weld[2] > WELD_FRACTION else None
     weights = bone_heat_weights(V, F, skeleton, part_ids=ids, weld=weld)
-    weights = rigid_part_weights(V, F, weights, part_ids=ids, weld=soup_weld)
+    weights = rigid_part_weights(V, F, weights, part_ids=ids, weld=weld)
     stages.start("labels")
     labelled = humanoid_labels(skeleton.names, skeleton.heads, skeleton.parents, V, weights)
     if not labelled.humanoid:

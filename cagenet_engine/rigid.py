@@ -40,7 +40,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from .mesh import validate_mesh
-from .weld import LONE_FACE_SHARE, lone_face_share, soup_pieces, weld_for_heat, welded_faces
+from .weld import LONE_FACE_SHARE, checked_weld, lone_face_share, soup_pieces, weld_for_heat, welded_faces
+from .weld import WELD_FRACTION as EXACT_WELD_FRACTION
 
 # A piece whose dominant bone carries at least this share of its (area-weighted) weight is rigid.
 RIGID_SHARE = 0.7
@@ -68,9 +69,9 @@ def mesh_pieces(vertices, faces, *, part_ids=None, weld=None) -> np.ndarray:
     vertices : (n,3) float; faces : (m,3) int.
     part_ids : (n,) int, optional
         Vertices of different parts (objects) are never welded together, even where they touch.
-    weld : (n,) int, optional
-        The vertex every vertex is welded to (`weld_for_heat`'s first output for the same mesh and
-        part_ids), to reuse a weld already made; by default the mesh is welded here.
+    weld : tuple, optional
+        What `weld_for_heat(vertices, faces, part_ids=part_ids)` returned, to reuse a weld already made
+        (`skin_weights` gives Rigid Parts the weld bone heat made); by default the mesh is welded here.
 
     Returns
     -------
@@ -89,18 +90,12 @@ def mesh_pieces(vertices, faces, *, part_ids=None, weld=None) -> np.ndarray:
             raise ValueError(f"part_ids must be an (n,) = ({n},) integer array, got {ids.dtype} {ids.shape}")
         keys = np.column_stack([ids.astype(np.int64), keys])
     if weld is not None:
-        welded = np.asarray(weld)
-        if welded.shape != (n,) or not np.issubdtype(welded.dtype, np.integer) or not (
-            0 <= welded.min() and welded.max() < n
-        ):
-            raise ValueError(
-                f"weld must be an (n,) = ({n},) array of this mesh's vertex indices, got {welded.dtype} "
-                f"{welded.shape}"
-            )
-        return _drifted_soup_pieces(F, welded.astype(np.int64))
+        representative, _, fraction = checked_weld(weld, n)
+        if fraction > EXACT_WELD_FRACTION:  # welded again from drifted copies
+            return _drifted_soup_pieces(F, representative)
     _, welded = np.unique(keys, axis=0, return_inverse=True)
     welded = welded.reshape(-1)
-    if len(F) and lone_face_share(welded_faces(F, welded), n) > LONE_FACE_SHARE:
+    if weld is None and len(F) and lone_face_share(welded_faces(F, welded), n) > LONE_FACE_SHARE:
         return _drifted_soup_pieces(F, weld_for_heat(V, F, part_ids=part_ids)[0])
     # Graph over vertices: face edges plus an edge from every vertex to its weld representative.
     rows = np.concatenate([F[:, 0], F[:, 1], F[:, 2], np.arange(n)])
@@ -108,9 +103,14 @@ def mesh_pieces(vertices, faces, *, part_ids=None, weld=None) -> np.ndarray:
     size = n + int(welded.max()) + 1
     graph = coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(size, size))
     _, labels = connected_components(graph, directed=False)
-    _, first, pieces = np.unique(labels[:n], return_index=True, return_inverse=True)
+    return _numbered_by_first_vertex(labels[:n])
+
+
+def _numbered_by_first_vertex(labels: np.ndarray) -> np.ndarray:
+    """(n,) int64: the pieces `labels` gives, renumbered 0..p-1 in order of their first vertex."""
+    _, first, pieces = np.unique(labels, return_index=True, return_inverse=True)
     rank = np.empty(len(first), np.int64)
-    rank[np.argsort(first)] = np.arange(len(first))  # number the pieces by their first vertex
+    rank[np.argsort(first)] = np.arange(len(first))
     return rank[pieces.reshape(-1)]
 
 
@@ -130,10 +130,7 @@ def _drifted_soup_pieces(F: np.ndarray, representative: np.ndarray) -> np.ndarra
     keys = np.where(mine >= 0, vertex_piece[np.maximum(mine, 0)], -1)
     alone = np.flatnonzero(keys < 0)
     keys[alone] = (keys.max() + 1 if len(keys) else 0) + np.arange(len(alone))
-    _, first, pieces = np.unique(keys, return_index=True, return_inverse=True)
-    rank = np.empty(len(first), np.int64)
-    rank[np.argsort(first)] = np.arange(len(first))  # number the pieces by their first vertex
-    return rank[pieces.reshape(-1)]
+    return _numbered_by_first_vertex(keys)
 
 
 def vertex_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
@@ -216,8 +213,8 @@ def rigid_part_weights(
     extent : float in [0, 1]
         Pieces whose bounding box's longest side is at most this share of the mesh's are rigid whatever
         their dominant share (0: only the share decides).
-    weld : (n,) int, optional
-        The vertex every vertex is welded to, to reuse a weld already made (see `mesh_pieces`).
+    weld : tuple, optional
+        What `weld_for_heat` returned for this mesh, to reuse a weld already made (see `mesh_pieces`).
     return_pieces : bool
         Also return a dict: "pieces" (n,) piece of every vertex, "rigid" (p,) bool, "bone" (p,) int,
         "share" (p,) float, "extent" (p,) float.

@@ -226,7 +226,7 @@ def tails_follow_chains(skeleton: "Skeleton") -> bool:
     single = np.flatnonzero(counts == 1)
     if not single.size:
         return True
-    child = np.array([int(np.flatnonzero(skeleton.parents == b)[0]) for b in single])
+    child = np.array([skeleton.children(b)[0] for b in single])
     reach = np.linalg.norm(skeleton.heads[child] - skeleton.heads[single], axis=1)
     gap = np.linalg.norm(skeleton.tails[single] - skeleton.heads[child], axis=1)
     return bool(np.mean(gap <= CHAIN_GAP * reach) >= TAILS_ON_CHAINS)

@@ -315,7 +315,8 @@ def checked_weld(weld, n: int) -> tuple[np.ndarray, np.ndarray, float]:
         or (welded.size and (welded.min() < 0 or welded.max() >= n))
     ):
         raise ValueError(
-            f"weld does not belong to this mesh of {n} vertices: weld it with weld_for_heat(vertices, faces)"
+            f"weld does not belong to this mesh of {n} vertices: weld must be what weld_for_heat(vertices, "
+            "faces) returned for it"
         )
     return representative.astype(np.int64, copy=False), welded.astype(np.int64, copy=False), fraction
 

@@ -4,13 +4,13 @@ import numpy as np
 import pytest
 from wild_meshes import box, triangle_soup, uv_sphere
 
-from cagenet_engine.heat import weld_for_heat
 from cagenet_engine.rigid import (
     RIGID_MIN_FACES,
     dominant_share,
     mesh_pieces,
     rigid_part_weights,
 )
+from cagenet_engine.weld import SOUP_WELD_FRACTION, weld_for_heat
 
 
 def _join(*parts):
@@ -137,13 +137,15 @@ def test_a_drifted_soup_welds_back_into_its_pieces_and_its_prop_goes_rigid():
     assert (out[prop_corner] == [0.0, 1.0, 0.0]).all()
     np.testing.assert_allclose(out[~prop_corner], W[~prop_corner], rtol=1e-6)
     # the weld bone heat made is taken as it is, and one that belongs to another mesh is refused
-    representative, _, _ = weld_for_heat(soup_V, soup_F)
-    assert (mesh_pieces(soup_V, soup_F, weld=representative) == pieces).all()
-    assert mesh_pieces(soup_V, soup_F, weld=np.arange(len(soup_V))).max() == len(soup_F) - 1
+    weld = weld_for_heat(soup_V, soup_F)
+    representative, welded, fraction = weld
+    assert (mesh_pieces(soup_V, soup_F, weld=weld) == pieces).all()
+    unwelded = np.arange(len(soup_V))
+    assert mesh_pieces(soup_V, soup_F, weld=(unwelded, soup_F, fraction)).max() == len(soup_F) - 1
     with pytest.raises(ValueError, match="weld must be"):
-        rigid_part_weights(soup_V, soup_F, W, weld=representative[:-1])
+        rigid_part_weights(soup_V, soup_F, W, weld=(representative[:-1], welded, fraction))
     with pytest.raises(ValueError, match="weld must be"):
-        mesh_pieces(soup_V, soup_F, weld=np.full(len(soup_V), len(soup_V)))
+        mesh_pieces(soup_V, soup_F, weld=(np.full(len(soup_V), len(soup_V)), welded, fraction))
 
 
 def test_pieces_that_a_drifted_weld_fused_at_a_vertex_part_again():
@@ -160,7 +162,7 @@ def test_pieces_that_a_drifted_weld_fused_at_a_vertex_part_again():
     b = len(first[0]) + np.argmin(np.linalg.norm(V[len(first[0]):] - V[a], axis=1))  # nearest of the second
     representative[source == b] = first_copy[a]
     on_second = source >= len(first[0])
-    pieces = mesh_pieces(soup_V, soup_F, weld=representative)
+    pieces = mesh_pieces(soup_V, soup_F, weld=(representative, representative[soup_F], SOUP_WELD_FRACTION))
     assert pieces.max() == 1
     apart = (source != a) & (source != b)
     assert (pieces[apart] == on_second[apart]).all()
