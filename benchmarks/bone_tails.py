@@ -29,29 +29,20 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from cagenet_engine import (  # noqa: E402
     RIGGING_MAX_INFLUENCES,
     RIGGING_PRUNE_THRESHOLD,
-    Skeleton,
     metrics,
     repair_tails,
     skin_weights,
 )
 from training import baselines  # noqa: E402
-from training.data.character import _relink_parents, load_character  # noqa: E402
+from training.data.character import load_character  # noqa: E402
 from training.evaluation.measure import (  # noqa: E402
+    IMPORTED_BY_BLENDER,
     add_character_arguments,
     artist_target,
     make_variant,
     split_characters,
     variant_rng,
 )
-
-IMPORTED_BY_BLENDER = (".glb", ".gltf", ".fbx")
-
-
-def imported_skeleton(character, derived):
-    """The deform skeleton of `derived` (the child-rule one) with the importer's tails."""
-    keep = character.deform_bones()
-    parents = _relink_parents(character.parents, keep)
-    return Skeleton(list(derived.names), character.heads[keep], character.tails_imported[keep], parents)
 
 
 def ours_l1(mesh, skeleton, target):
@@ -97,7 +88,7 @@ def main(argv=None):
     for relative_path, cache_file in characters:
         character = load_character(cache_file)
         derived, target = artist_target(character)
-        imported = imported_skeleton(character, derived)
+        imported, _ = character.skeleton(deform_only=True, tails="imported")
         # what Skin does with the importer's tails: keeps them, or repairs them when they are not the chains
         as_skin_runs, repaired = repair_tails(imported)
         if args.repaired_only and not repaired:

@@ -451,3 +451,49 @@ def test_the_target_against_automatic_weights_counts_characters_not_the_mean():
     rows[1]["l1"] = 0.29
     line = next(x for x in tables.targets_section(rows, []).splitlines() if "Automatic Weights" in x)
     assert "ours lower on 2 of 3" in line and line.endswith("| met |")
+
+
+def test_the_tails_protocol_gives_the_baselines_the_importers_tails_and_cage_skin_its_repair():
+    character = tube_character()
+    made_up = character.tails.copy()
+    made_up[0] = [0.4, 0.0, 0.05]  # the root's tail points across the chain, as glTF importers make them
+    character = Character(**{**character.__dict__, "tails_imported": made_up})
+    child_tails = character.tails
+    for path in ("toys/tube.glb", "0ad/units/tube"):
+        baseline, ours, deform = measure.evaluation_skeletons(character, path, "child")
+        assert np.array_equal(baseline.tails, child_tails) and np.array_equal(ours.tails, child_tails)
+        assert list(deform) == [0, 1]
+    baseline, ours, _ = measure.evaluation_skeletons(character, "toys/tube.fbx", "imported")
+    assert np.allclose(baseline.tails, made_up)  # Automatic Weights gets what the user's armature has
+    assert np.allclose(ours.tails, child_tails)  # Skin repairs made-up tails
+    assert list(ours.names) == list(baseline.names)
+    # a loader that is not Blender's: its stored tails are a guess, not what a Blender user has
+    baseline, ours, _ = measure.evaluation_skeletons(character, "0ad/units/tube", "imported")
+    assert np.allclose(baseline.tails, child_tails) and np.allclose(ours.tails, child_tails)
+    # tails on the chains are kept as the importer made them, for every method
+    on_chain = child_tails.copy()
+    on_chain[1] = [0.0, 0.1, 0.9]  # a leaf may point anywhere
+    character = Character(**{**character.__dict__, "tails_imported": on_chain})
+    baseline, ours, _ = measure.evaluation_skeletons(character, "toys/tube.glb", "imported")
+    assert np.allclose(baseline.tails, on_chain) and np.allclose(ours.tails, on_chain)
+    with pytest.raises(ValueError, match="tails must be one of"):
+        measure.evaluation_skeletons(character, "toys/tube.glb", "artist")
+
+
+def test_rows_of_two_tails_protocols_never_mix_in_one_folder(tmp_path):
+    cache = tmp_path / "cache"
+    save_character(tube_character(), cache / "tube.npz")
+    index = {"toys/tube.glb": {"status": "ok", "cache_file": "tube.npz"}}
+    (cache / "index.json").write_text(json.dumps(index))
+    split = tmp_path / "split.json"
+    split.write_text(json.dumps({"train": [], "validation": [], "test": ["toys/tube.glb"], "humanoid": []}))
+    out = tmp_path / "out"
+    arguments = ["--cache", str(cache), "--split", str(split), "--out", str(out), "--no-seg",
+                 "--methods", "nearest_bone", "--variants", "clean"]
+    evaluate.main([*arguments, "--tails", "imported"])
+    rows = [json.loads(line) for line in (out / "skinning.jsonl").read_text().splitlines()]
+    assert [r["tails"] for r in rows] == ["imported"]
+    assert "Bone tails: what a user's armature has" in (out / "tables.md").read_text()
+    with pytest.raises(SystemExit, match="--tails imported"):
+        evaluate.main(arguments)  # the default protocol into a folder of the other one
+    assert len((out / "skinning.jsonl").read_text().splitlines()) == 1

@@ -91,6 +91,14 @@ def build_parser():
     )
     parser.add_argument("--characters", default="", help="comma-separated substrings of test paths to keep")
     parser.add_argument("--seed", type=int, default=0, help="seeds the wild variants")
+    parser.add_argument(
+        "--tails",
+        choices=measure.TAILS,
+        default="child",
+        help="bone tails: child = every method the child rule (the tables' protocol); imported = what a "
+        "user's armature has, the importer's tails for .glb/.gltf/.fbx files, repaired for Cage Skin's "
+        "methods as Skin repairs them (measure into its own --out)",
+    )
     parser.add_argument("--skin-checkpoint", default=None, help="skin checkpoint NAME (default: shipped)")
     parser.add_argument("--seg-checkpoint", default=None, help="seg checkpoint NAME (default: shipped)")
     parser.add_argument(

@@ -106,14 +106,21 @@ class Character:
         """(D,) int64: indices of the bones that carry weight (the ground-truth deform set)."""
         return np.flatnonzero(self.carries_weight).astype(np.int64)
 
-    def skeleton(self, deform_only=False):
+    def skeleton(self, deform_only=False, tails="child"):
         """`cagenet_engine.Skeleton` of all bones, or of the deform set (parents re-linked to the
-        nearest deform ancestor). Returns (skeleton, bone_indices (B',) int64)."""
+        nearest deform ancestor). Returns (skeleton, bone_indices (B',) int64).
+
+        tails: "child", the child rule (`derive_tails`, what training and the tables use), or "imported",
+        the importer's own tails (`tails_imported`: for a file Blender imports, what a user's armature
+        has)."""
         from cagenet_engine import Skeleton
 
+        if tails not in ("child", "imported"):
+            raise ValueError(f"tails must be 'child' or 'imported', got {tails!r}")
         keep = self.deform_bones() if deform_only else np.arange(self.n_bones, dtype=np.int64)
         parents = _relink_parents(self.parents, keep)
-        skeleton = Skeleton([self.bone_names[i] for i in keep], self.heads[keep], self.tails[keep], parents)
+        ends = self.tails if tails == "child" else self.tails_imported
+        skeleton = Skeleton([self.bone_names[i] for i in keep], self.heads[keep], ends[keep], parents)
         return skeleton, keep
 
     def welded(self):

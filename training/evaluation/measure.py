@@ -59,6 +59,38 @@ METHOD_LABELS = {
 }
 
 
+# Bone tails the methods get (`evaluate.py --tails`). "child": every method the cache's child-rule tails
+# (`training.data.character.derive_tails`), what the tables have always used. "imported": what a user's
+# armature has in Blender: the importer's tails for the files Blender imports (IMPORTED_BY_BLENDER; other
+# sources' stored tails are their loaders' guesses, so they keep the child rule), with Cage Skin's own
+# methods given them as Skin uses them, repaired by `cagenet_engine.repair_tails` where the importer made
+# them up (glTF stores no tails).
+TAILS = ("child", "imported")
+IMPORTED_BY_BLENDER = (".glb", ".gltf", ".fbx")
+
+
+def evaluation_skeletons(character, relative_path, tails="child"):
+    """(skeleton for the baselines, skeleton for Cage Skin's methods, deform bone indices) of a cached
+    character under the `tails` protocol (TAILS); both skeletons have the same bones, in the same order."""
+    from cagenet_engine import repair_tails
+
+    if tails not in TAILS:
+        raise ValueError(f"tails must be one of {TAILS}, got {tails!r}")
+    imported = tails == "imported" and relative_path.endswith(IMPORTED_BY_BLENDER)
+    skeleton, deform = character.skeleton(deform_only=True, tails="imported" if imported else "child")
+    ours = repair_tails(skeleton)[0] if imported else skeleton
+    return skeleton, ours, deform
+
+
+def check_tails(rows, tails, path):
+    """SystemExit when stored `rows` were measured under another tails protocol than `tails`."""
+    other = sorted({r.get("tails", "child") for r in rows} - {tails})
+    if other:
+        raise SystemExit(
+            f"{path} holds rows measured with --tails {other[0]}; measure --tails {tails} into another --out"
+        )
+
+
 class MethodUnavailable(RuntimeError):
     """A method cannot run in this environment at all (no bpy, no checkpoint): skipped, not a failure."""
 
@@ -262,6 +294,8 @@ def score_skinning(result, mesh, target, frames):
 def evaluate_skinning(characters, split, args):
     """Measure every (character, variant, method) not yet in skinning.jsonl; returns all rows."""
     path = args.out / "skinning.jsonl"
+    tails = getattr(args, "tails", "child")
+    check_tails(store.read_rows(path), tails, path)
     done = {(r["character"], r["variant"], r["method"]) for r in store.read_rows(path)}
     unavailable = {}
     hard_surface = set(split.get("hard_surface", []))
@@ -273,7 +307,7 @@ def evaluate_skinning(characters, split, args):
     }
     for relative_path, cache_file in characters:
         character = load_character(cache_file)
-        skeleton, deform = character.skeleton(deform_only=True)
+        skeleton, ours_skeleton, deform = evaluation_skeletons(character, relative_path, tails)
         weights = character.weights[:, deform].astype(np.float64)
         frames = character.pose_matrices[:, deform]
         for variant in args.variants:
@@ -284,7 +318,8 @@ def evaluate_skinning(characters, split, args):
                 if key in done or method in unavailable:
                     continue
                 try:
-                    result = run_skin_method(method, mesh, skeleton, options)
+                    chosen = ours_skeleton if method in OURS_METHODS else skeleton
+                    result = run_skin_method(method, mesh, chosen, options)
                 except MethodUnavailable as error:
                     unavailable[method] = str(error)
                     print(f"{method}: not run ({error})")
@@ -301,6 +336,7 @@ def evaluate_skinning(characters, split, args):
                     "n_faces": int(len(mesh.faces)),
                     "n_bones": int(skeleton.n_bones),
                     "n_frames": int(len(frames)),
+                    "tails": tails,
                     "hard_surface": relative_path in hard_surface,
                     **score_skinning(result, mesh, target, frames),
                 }
@@ -324,6 +360,8 @@ def evaluate_segmentation(characters, split, args):
     from training.data.seglabels import face_labels as target_face_labels
 
     path = args.out / "segmentation.jsonl"
+    tails = getattr(args, "tails", "child")
+    check_tails(store.read_rows(path), tails, path)
     done = {(r["character"], r["variant"], r["method"]) for r in store.read_rows(path)}
     humanoids = set(split.get("humanoid", []))
     methods = list(args.seg_methods)
@@ -352,10 +390,11 @@ def evaluate_segmentation(characters, split, args):
                     "variant": variant,
                     "method": method,
                     "n_faces": int(len(mesh.faces)),
+                    "tails": tails,
                 }
                 try:
                     if method == "armature":
-                        skeleton, _ = character.skeleton(deform_only=True)
+                        _, skeleton, _ = evaluation_skeletons(character, relative_path, tails)
                         _, info = segment(
                             mesh.vertices, mesh.faces, skeleton=skeleton, part_ids=mesh.part_ids,
                             checkpoint=args.seg_checkpoint, return_info=True, **args.seg_options,

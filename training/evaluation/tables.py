@@ -31,6 +31,7 @@ def report(skin_rows, seg_rows, unavailable, *, skin_checkpoint, seg_checkpoint,
     run to the reason.
     """
     sections = [
+        tails_line(skin_rows + seg_rows),
         targets_section(skin_rows, seg_rows),
         skinning_tables(skin_rows, unavailable),
         group_table(skin_rows),
@@ -38,6 +39,22 @@ def report(skin_rows, seg_rows, unavailable, *, skin_checkpoint, seg_checkpoint,
         training_table(skin_checkpoint, seg_checkpoint, nocage_checkpoints),
     ]
     return "\n\n".join(sections) + "\n"
+
+
+TAILS_TEXT = {
+    "child": "every method the child rule (a bone ends at its child's head, a leaf continues its parent)",
+    "imported": (
+        "what a user's armature has: the importer's tails for the .glb, .gltf and .fbx files (the child "
+        "rule for the other sources), given to Cage Skin's methods as Skin uses them, repaired where the "
+        "importer made them up (`cagenet_engine.repair_tails`)"
+    ),
+}
+
+
+def tails_line(rows) -> str:
+    """One line saying which bone tails the rows were measured with (`evaluate.py --tails`)."""
+    used = sorted({r.get("tails", "child") for r in rows}) or ["child"]
+    return "Bone tails: " + "; ".join(f"{TAILS_TEXT.get(t, t)} (`--tails {t}`)" for t in used) + "."
 
 
 def _mean(values):
