@@ -98,6 +98,25 @@ def upright_positions(cage_vertices, mass) -> np.ndarray:
     return (vertices - centre) / height
 
 
+def aligned_positions(cage_vertices, mass) -> np.ndarray:
+    """(c,3) float cage vertices, (c,) float vertex areas -> (c,3) float64 `upright_positions` turned about
+    +Z so that the area-weighted spread of (x, y) is widest along x (its principal axis), each horizontal
+    axis's sign chosen so that the area-weighted third moment along it is >= 0.
+
+    The same whatever rotation about +Z the input had, except that a character symmetric along an axis
+    (left and right of a humanoid) has no preferred sign there, and one as wide as it is deep no preferred
+    axis: training draws both signs (`training.tasks.seg`); the labels have no left and right.
+    """
+    upright = upright_positions(cage_vertices, mass)
+    weights = np.asarray(mass, dtype=np.float64) / float(np.sum(mass))
+    horizontal = upright[:, :2]
+    covariance = (horizontal * weights[:, None]).T @ horizontal
+    _, axes = np.linalg.eigh(covariance)  # ascending eigenvalues: the widest axis last
+    turned = horizontal @ axes[:, ::-1]
+    signs = np.where(weights @ turned**3 < 0, -1.0, 1.0)
+    return np.concatenate([turned * signs, upright[:, 2:]], axis=1)
+
+
 def segmentation_features(
     operators: CageOperators, cage_vertices=None, *, seg_input: str = "hks"
 ) -> np.ndarray:
@@ -108,11 +127,12 @@ def segmentation_features(
     operators : CageOperators of the cage
     cage_vertices : (c,3) float, the cage in any frame that differs from world space (z up) by a
         translation and a uniform scale (the unit box, the world); needed by "xyz_hks" only
-    seg_input : "hks" (the shipped net) or "xyz_hks"
+    seg_input : "hks", "xyz_hks" or "xyz_aligned_hks" (`specification.SEG_INPUTS`)
 
     Returns
     -------
-    (c,16) float64 HKS at HKS_TIMES, or (c,19) float64 `upright_positions` then HKS.
+    (c,16) float64 HKS at HKS_TIMES, or (c,19) float64 `upright_positions` (`aligned_positions` for
+    "xyz_aligned_hks") then HKS.
     """
     seg_input_names(seg_input)  # validates the name
     hks = heat_kernel_signature(operators.evals, operators.evecs, HKS_TIMES)
@@ -126,7 +146,8 @@ def segmentation_features(
             f"cage_vertices: expected shape ({operators.n_vertices}, 3) to match the operators, "
             f"got {vertices.shape}"
         )
-    return np.concatenate([upright_positions(vertices, operators.mass), hks], axis=1)
+    positions = aligned_positions if seg_input == "xyz_aligned_hks" else upright_positions
+    return np.concatenate([positions(vertices, operators.mass), hks], axis=1)
 
 
 def bone_frames(skeleton: Skeleton) -> np.ndarray:

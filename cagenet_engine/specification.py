@@ -28,7 +28,14 @@ UPRIGHT_FEATURE_NAMES = ("upright_x", "upright_y", "upright_z")
 # The seg net's inputs by name (metadata["input"]["vertex_features"] holds the names): HKS alone (the
 # shipped net), or upright positions then HKS (DiffusionNet's xyz input, made canonical up to a
 # rotation about +Z; training rotates about Z).
-SEG_INPUTS = {"hks": HKS_FEATURE_NAMES, "xyz_hks": UPRIGHT_FEATURE_NAMES + HKS_FEATURE_NAMES}
+# "xyz_aligned_hks": the upright positions turned about +Z so that the cage's widest horizontal spread
+# lies along x (`network.aligned_positions`): canonical up to the signs of x and y, which training draws.
+ALIGNED_FEATURE_NAMES = ("aligned_x", "aligned_y", "upright_z")
+SEG_INPUTS = {
+    "hks": HKS_FEATURE_NAMES,
+    "xyz_hks": UPRIGHT_FEATURE_NAMES + HKS_FEATURE_NAMES,
+    "xyz_aligned_hks": ALIGNED_FEATURE_NAMES + HKS_FEATURE_NAMES,
+}
 
 VERTEX_FEATURE_NAMES = (
     ("x", "y", "z")  # cage vertex position in the operators' unit-sphere frame
@@ -152,14 +159,14 @@ def _mlp_shapes(prefix, sizes):
 
 
 def seg_input_names(seg_input: str) -> tuple[str, ...]:
-    """The vertex feature names of a seg input ("hks" or "xyz_hks", `SEG_INPUTS`)."""
+    """The vertex feature names of a seg input ("hks", "xyz_hks" or "xyz_aligned_hks", `SEG_INPUTS`)."""
     if seg_input not in SEG_INPUTS:
         raise ValueError(f"seg_input: expected one of {tuple(SEG_INPUTS)}, got {seg_input!r}")
     return SEG_INPUTS[seg_input]
 
 
 def seg_input_of(metadata: dict) -> str:
-    """The seg input ("hks" or "xyz_hks") whose names metadata["input"]["vertex_features"] lists.
+    """The seg input (a key of `SEG_INPUTS`) whose names metadata["input"]["vertex_features"] lists.
 
     Raises CheckpointError when the names are those of no seg input this code builds.
     """

@@ -14,7 +14,7 @@ from test_operators import perturbed_sphere
 
 from cagenet_engine import checkpoint as checkpoint_io
 from cagenet_engine import pipeline
-from cagenet_engine.network import SegNet, segmentation_features, upright_positions
+from cagenet_engine.network import SegNet, aligned_positions, segmentation_features, upright_positions
 from cagenet_engine.operators import HKS_TIMES, CageOperators, heat_kernel_signature
 from cagenet_engine.specification import (
     SEG_INPUTS,
@@ -55,6 +55,38 @@ def test_upright_positions_span_unit_height_and_follow_rotations_about_z_only():
     # a rotation about x (another up) does not: the frame is not rotation-invariant
     tipped = upright_positions(vertices[:, [0, 2, 1]], mass)
     assert np.abs(tipped - upright).max() > 0.1
+
+
+def test_aligned_positions_are_the_same_whatever_the_turn_and_put_the_widest_spread_along_x():
+    vertices, _ = tall_sphere()
+    rng = np.random.default_rng(3)
+    mass = rng.uniform(0.5, 1.5, len(vertices))
+    # wider along y than x, with more of it on one side (an arm raised): a preferred axis and signs
+    vertices = vertices * np.array([1.0, 2.5, 1.0])
+    vertices[vertices[:, 1] > vertices[:, 1].mean() + 0.3, 1] += 0.4
+    aligned = aligned_positions(vertices, mass)
+    np.testing.assert_allclose(aligned[:, 2], upright_positions(vertices, mass)[:, 2], atol=1e-12)
+    spread = np.cov(aligned[:, :2].T, aweights=mass)
+    assert spread[0, 0] > 2.0 * spread[1, 1] and abs(spread[0, 1]) < 1e-9
+    weights = mass / mass.sum()
+    assert np.all(weights @ aligned[:, :2] ** 3 >= 0)
+    for angle in (0.4, 2.1, 4.0):
+        moved = 1.7 * vertices @ rotation_about_z(angle).T + np.array([3.0, -2.0, 1.0])
+        np.testing.assert_allclose(aligned_positions(moved, 3.0 * mass), aligned, atol=1e-9)
+    # not invariant to anything else: tipped over, the character is another input
+    assert not np.allclose(aligned_positions(vertices[:, [0, 2, 1]], mass), aligned, atol=1e-3)
+
+
+def test_aligned_training_steps_draw_the_signs_and_turn_little():
+    torch = pytest.importorskip("torch")
+    seg_task = pytest.importorskip("training.tasks.seg")
+    vertices, faces = tall_sphere()
+    operators = CageOperators.compute(vertices, faces, k=K)
+    features = torch.as_tensor(segmentation_features(operators, vertices, seg_input="xyz_aligned_hks"))
+    mirrored = seg_task.rotate_upright(features, 0.0, signs=(-1.0, 1.0)).numpy()
+    np.testing.assert_allclose(mirrored[:, 0], -features[:, 0].numpy())
+    np.testing.assert_allclose(mirrored[:, 1:], features[:, 1:].numpy())
+    assert seg_task.ALIGNED_TURN <= np.radians(30)
 
 
 def test_upright_positions_refuse_flat_cages_and_bad_shapes():

@@ -429,10 +429,12 @@ class SegConfig(TrainConfig):
         Stored faces used per step (0: all; preset).
     seg_input : str
         The net's input (`cagenet_engine.specification.SEG_INPUTS`): "hks" (HKS alone, the shipped net)
-        or "xyz_hks" (the cage in the upright frame, `network.upright_positions`, then HKS).
+        "xyz_hks" (the cage in the upright frame, `network.upright_positions`, then HKS) or
+        "xyz_aligned_hks" (`network.aligned_positions`, then HKS).
     xyz_scale_jitter : float
         With "xyz_hks", each step rotates the upright positions about +Z by a uniform random angle and
-        scales them by a uniform factor in [1 - jitter, 1 + jitter] (0: rotation only).
+        scales them by a uniform factor in [1 - jitter, 1 + jitter] (0: rotation only); with
+        "xyz_aligned_hks" the same scale, random signs of x and y and a turn of at most ALIGNED_TURN.
     """
 
     TASK: ClassVar[str] = "seg"
@@ -514,8 +516,10 @@ class SegConfig(TrainConfig):
         parser.add_argument(
             "--seg-input",
             choices=tuple(SEG_INPUTS),
-            help="the net's input: hks (HKS alone, as shipped) or xyz_hks (the cage's positions in the "
-            "upright frame, z up, unit height, then HKS; rotated about z each step)",
+            help="the net's input: hks (HKS alone), xyz_hks (the cage's positions in the upright frame, z "
+            "up, unit height, then HKS; rotated about z each step) or xyz_aligned_hks (the same positions turned "
+            "so that the widest horizontal spread lies along x; each step draws the signs of x and y and "
+            "turns them by at most 15 degrees)",
         )
         parser.add_argument(
             "--xyz-scale-jitter",

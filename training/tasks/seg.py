@@ -90,11 +90,22 @@ def sample_features(sample: dict, seg_input: str) -> torch.Tensor:
     return tensors[key]
 
 
-def rotate_upright(features: torch.Tensor, angle: float, scale: float = 1.0) -> torch.Tensor:
-    """(c, C_in) "xyz_hks" features with the upright positions (the first 3 columns) rotated by `angle`
-    radians about +Z and multiplied by `scale`; the other columns unchanged."""
+# "xyz_aligned_hks" steps turn the aligned positions by at most this (radians) about +Z, so that the net
+# does not rely on the principal axis more exactly than a character's pose gives it.
+ALIGNED_TURN = np.radians(15.0)
+
+
+def rotate_upright(
+    features: torch.Tensor, angle: float, scale: float = 1.0, signs=(1.0, 1.0)
+) -> torch.Tensor:
+    """(c, C_in) "xyz_hks" / "xyz_aligned_hks" features with the positions (the first 3 columns) rotated by
+    `angle` radians about +Z, their x and y then multiplied by `signs`, all three by `scale`; the other
+    columns unchanged."""
     cosine, sine = float(np.cos(angle)) * scale, float(np.sin(angle)) * scale
-    rotation = features.new_tensor([[cosine, -sine, 0.0], [sine, cosine, 0.0], [0.0, 0.0, scale]])
+    sx, sy = float(signs[0]), float(signs[1])
+    rotation = features.new_tensor(
+        [[sx * cosine, -sx * sine, 0.0], [sy * sine, sy * cosine, 0.0], [0.0, 0.0, scale]]
+    )
     n = len(UPRIGHT_FEATURE_NAMES)
     return torch.cat([features[:, :n] @ rotation.T, features[:, n:]], dim=1)
 
@@ -118,7 +129,11 @@ def step_loss_factory(config: SegConfig, device: torch.device):
         )
         rows, faces = _face_batch(arrays["face_rows"], chosen)
         features = sample_features(sample, seg_input)
-        if seg_input != "hks":
+        if seg_input == "xyz_aligned_hks":  # canonical up to the signs of x and y: draw both, turn a little
+            angle = rng.uniform(-ALIGNED_TURN, ALIGNED_TURN)
+            scale = rng.uniform(1.0 - jitter, 1.0 + jitter) if jitter else 1.0
+            features = rotate_upright(features, angle, scale, signs=rng.choice([-1.0, 1.0], size=2))
+        elif seg_input != "hks":
             angle = rng.uniform(0.0, 2.0 * np.pi)
             scale = rng.uniform(1.0 - jitter, 1.0 + jitter) if jitter else 1.0
             features = rotate_upright(features, angle, scale)
@@ -139,7 +154,7 @@ def predict_faces(model, sample, rotation: float = 0.0) -> np.ndarray:
     radians about +Z first (which changes the input of an "xyz_hks" net only)."""
     model.eval()
     features = sample_features(sample, model.seg_input)
-    if rotation and model.seg_input != "hks":
+    if rotation and model.seg_input == "xyz_hks":  # the other inputs do not change when it turns
         features = rotate_upright(features, rotation)
     logits = model(sample["operators"], features)
     vertex_logits = mesh_logits(sample, np.arange(len(sample["arrays"]["rows"])), logits)
