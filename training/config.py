@@ -516,10 +516,10 @@ class SegConfig(TrainConfig):
         parser.add_argument(
             "--seg-input",
             choices=tuple(SEG_INPUTS),
-            help="the net's input: hks (HKS alone), xyz_hks (the cage's positions in the upright frame, z "
-            "up, unit height, then HKS; rotated about z each step) or xyz_aligned_hks (the same positions turned "
-            "so that the widest horizontal spread lies along x; each step draws the signs of x and y and "
-            "turns them by at most 15 degrees)",
+            help="the net's input: hks (HKS alone), xyz_hks (the cage's positions in the upright frame, "
+            "z up, unit height, then HKS; rotated about z each step) or xyz_aligned_hks (the same "
+            "positions turned so that the widest horizontal spread lies along x; each step draws the "
+            "signs of x and y and turns them by at most 15 degrees)",
         )
         parser.add_argument(
             "--xyz-scale-jitter",
