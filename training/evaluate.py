@@ -21,7 +21,12 @@ Automatic Weights on the mesh as given); "bone_heat_merged" (Merge by Distance a
 first, what a user tries next); "nearest_bone"; "nocage" (the paper's baseline: DiffusionNet trained and run
 on the mesh itself, no cage: `python -m training.train skin --no-cage`,
 `training.baselines.diffusionnet_nocage_weights`); "bbw" (libigl, where TetGen can mesh the interior).
-Every method gets the deform bones only (the bones that carry ground-truth weight).
+Every method gets the deform bones only (the bones that carry ground-truth weight), with child-rule tails by
+default; ``--tails imported`` gives every method what a user's armature has in Blender instead (the
+importer's tails for .glb/.gltf/.fbx files) and Cage Skin's own methods those tails as Skin repairs them
+(`measure.evaluation_skeletons`); such rows go to their own ``--out``:
+
+    python training/evaluate.py --tails imported --out out/evaluation_user_tails --publish test_user_tails
 
 Metrics per row (one character, one variant, one method), in unit-box units (the cache stores unit-box
 coordinates): RigNet's L1, precision, recall and F1 of influential bones (> 1e-4)
