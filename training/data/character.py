@@ -115,8 +115,8 @@ class Character:
         has)."""
         from cagenet_engine import Skeleton
 
-        if tails not in ("child", "imported"):
-            raise ValueError(f"tails must be 'child' or 'imported', got {tails!r}")
+        if tails not in TAILS:
+            raise ValueError(f"tails must be one of {TAILS}, got {tails!r}")
         keep = self.deform_bones() if deform_only else np.arange(self.n_bones, dtype=np.int64)
         parents = _relink_parents(self.parents, keep)
         ends = self.tails if tails == "child" else self.tails_imported
@@ -209,6 +209,10 @@ def signed_volume(vertices, faces):
     """Signed volume enclosed by the triangles (positive when faces point outward on closed parts)."""
     a, b, c = (vertices[faces[:, i]] for i in range(3))
     return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+
+
+# The bone tails a cached character gives (`Character.skeleton`): the child rule, or the importer's own.
+TAILS = ("child", "imported")
 
 
 def derive_tails(heads, tails_imported, parents, min_length=1e-6):

@@ -22,7 +22,7 @@ from cagenet_engine import metrics
 from training import baselines
 from training.data import augment
 from training.data.build import load_index
-from training.data.character import load_character
+from training.data.character import TAILS, load_character
 from training.data.split import load_split
 from training.evaluation import HAVE_BPY, store
 
@@ -65,7 +65,6 @@ METHOD_LABELS = {
 # sources' stored tails are their loaders' guesses, so they keep the child rule), with Cage Skin's own
 # methods given them as Skin uses them, repaired by `cagenet_engine.repair_tails` where the importer made
 # them up (glTF stores no tails).
-TAILS = ("child", "imported")
 IMPORTED_BY_BLENDER = (".glb", ".gltf", ".fbx")
 
 
@@ -295,8 +294,9 @@ def evaluate_skinning(characters, split, args):
     """Measure every (character, variant, method) not yet in skinning.jsonl; returns all rows."""
     path = args.out / "skinning.jsonl"
     tails = getattr(args, "tails", "child")
-    check_tails(store.read_rows(path), tails, path)
-    done = {(r["character"], r["variant"], r["method"]) for r in store.read_rows(path)}
+    stored = store.read_rows(path)
+    check_tails(stored, tails, path)
+    done = {(r["character"], r["variant"], r["method"]) for r in stored}
     unavailable = {}
     hard_surface = set(split.get("hard_surface", []))
     options = {
@@ -361,8 +361,9 @@ def evaluate_segmentation(characters, split, args):
 
     path = args.out / "segmentation.jsonl"
     tails = getattr(args, "tails", "child")
-    check_tails(store.read_rows(path), tails, path)
-    done = {(r["character"], r["variant"], r["method"]) for r in store.read_rows(path)}
+    stored = store.read_rows(path)
+    check_tails(stored, tails, path)
+    done = {(r["character"], r["variant"], r["method"]) for r in stored}
     humanoids = set(split.get("humanoid", []))
     methods = list(args.seg_methods)
     nocage_checkpoint = Path(str(args.nocage_seg_checkpoint))

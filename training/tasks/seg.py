@@ -129,14 +129,12 @@ def step_loss_factory(config: SegConfig, device: torch.device):
         )
         rows, faces = _face_batch(arrays["face_rows"], chosen)
         features = sample_features(sample, seg_input)
-        if seg_input == "xyz_aligned_hks":  # canonical up to the signs of x and y: draw both, turn a little
-            angle = rng.uniform(-ALIGNED_TURN, ALIGNED_TURN)
+        if seg_input != "hks":
+            aligned = seg_input == "xyz_aligned_hks"  # canonical up to the signs of x and y: turn a little
+            angle = rng.uniform(-ALIGNED_TURN, ALIGNED_TURN) if aligned else rng.uniform(0.0, 2.0 * np.pi)
             scale = rng.uniform(1.0 - jitter, 1.0 + jitter) if jitter else 1.0
-            features = rotate_upright(features, angle, scale, signs=rng.choice([-1.0, 1.0], size=2))
-        elif seg_input != "hks":
-            angle = rng.uniform(0.0, 2.0 * np.pi)
-            scale = rng.uniform(1.0 - jitter, 1.0 + jitter) if jitter else 1.0
-            features = rotate_upright(features, angle, scale)
+            signs = rng.choice([-1.0, 1.0], size=2) if aligned else (1.0, 1.0)
+            features = rotate_upright(features, angle, scale, signs=signs)
         cage_logits = model(sample["operators"], features)
         return segmentation_loss(
             mesh_logits(sample, rows, cage_logits),
