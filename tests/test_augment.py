@@ -14,6 +14,7 @@ from training.data.augment import (
     pose_character,
     random_wild,
     split_patches,
+    stylise_character,
     triangle_soup,
 )
 from training.data.character import blend_points
@@ -134,3 +135,34 @@ def test_bad_arguments_raise(mesh):
         split_patches(mesh, rng, n_patches=0)
     with pytest.raises(ValueError, match="faces index"):
         WildMesh.from_arrays(np.zeros((3, 3)), np.array([[0, 1, 3]]))
+
+
+def test_stylised_proportions_shorten_the_leg_and_grow_the_head_with_the_skeleton():
+    from cagenet_engine.specification import SEGMENT_LABELS
+    from training.data import augment
+
+    character = two_bone_character()
+    # the lower bone as a leg chain's top (along +z from its head at z=-0.5), the upper as the head
+    labels = np.array([SEGMENT_LABELS.index("upper_leg"), SEGMENT_LABELS.index("head")])
+    vertices, heads, tails, (head, arm, leg) = stylise_character(character, labels, np.random.default_rng(4))
+    assert augment.STYLISED_HEAD_SCALE[0] <= head <= augment.STYLISED_HEAD_SCALE[1]
+    assert augment.STYLISED_LEG_LENGTH[0] <= leg <= augment.STYLISED_LEG_LENGTH[1]
+    assert augment.STYLISED_ARM_LENGTH[0] <= arm <= augment.STYLISED_ARM_LENGTH[1]
+    # the leg is shortened along its axis about its head, and the head bone rides on it, grown
+    np.testing.assert_allclose(heads[0], character.heads[0])
+    np.testing.assert_allclose(heads[1], [0.0, 0.0, -0.5 + 0.5 * leg], atol=1e-12)
+    # (its children inherit the leg's map too: here the head grows and is shortened along z with the leg)
+    np.testing.assert_allclose(tails[1] - heads[1], [0.0, 0.0, head * leg * 0.5], atol=1e-12)
+    # a vertex on the lower bone alone only moves along the leg's axis; the hat (upper bone) grows
+    on_lower = np.flatnonzero(character.weights[:, 0] == 1.0)[0]
+    moved = vertices[on_lower] - character.vertices[on_lower]
+    assert abs(moved[0]) < 1e-12 and abs(moved[1]) < 1e-12
+    hat = character.part_ids == 1
+    assert np.ptp(vertices[hat, 0]) == pytest.approx(head * np.ptp(character.vertices[hat, 0]))
+    # the same draws give the same character; an unlabelled skeleton is not moved
+    again = stylise_character(character, labels, np.random.default_rng(4))[0]
+    np.testing.assert_array_equal(again, vertices)
+    still = stylise_character(character, np.array([-1, -1]), np.random.default_rng(4))[0]
+    np.testing.assert_allclose(still, character.vertices, atol=1e-12)
+    with pytest.raises(ValueError, match="bone_labels must have shape"):
+        stylise_character(character, labels[:1], np.random.default_rng(4))

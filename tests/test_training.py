@@ -7,6 +7,7 @@ written to a character cache exactly as `training.data.build` writes real ones. 
 300 faces) and the MVC kernel runs on numpy (no numba compilation), so the whole file takes seconds.
 """
 
+import dataclasses
 import json
 import types
 from pathlib import Path
@@ -294,6 +295,7 @@ def test_config_fills_presets_derived_paths_and_keeps_explicit_values(tmp_path):
         "faces_per_step",
         "seg_input",
         "xyz_scale_jitter",
+        "stylised_variants",
     }
     assert skin.weight_decay == 0.0 and "weight_decay" not in skin.as_dict()  # skinning: plain Adam
     with pytest.raises(ValueError, match="--ship with --no-cage"):
@@ -422,6 +424,25 @@ def test_preprocessing_is_cached_and_carries_the_ground_truth(cache):
         assert sample["pair_features"].shape[:2] == (records[0]["cage_vertices"], 11)
     mvc = np.load(records[0]["mvc_path"])
     np.testing.assert_allclose(mvc.sum(axis=1), 1.0, atol=1e-5)
+
+
+def test_stylised_segmentation_samples_add_to_the_cache_and_leave_the_others_as_they_were(cache):
+    path = sorted(cache["data"].glob("*.npz"))[0]
+    plain = preprocess.PreprocessOptions(
+        task="seg", eps_values=(0.02,), cage_faces=300, max_cage_faces=400, k=24, max_rows=600,
+        posed_variants=0,
+    )
+    records = preprocess.preprocess_character(path, plain, cache["pre"])
+    assert [r["variant"] for r in records] == ["rest"]
+    stylised = preprocess.preprocess_character(
+        path, dataclasses.replace(plain, stylised_variants=1), cache["pre"]
+    )
+    assert stylised[0]["path"] == records[0]["path"]  # the rest sample is reused, not rebuilt
+    assert len(stylised) == 2 and stylised[1]["variant"].startswith("stylised0(")
+    with np.load(stylised[1]["path"]) as sample, np.load(records[0]["path"]) as rest:
+        assert not np.allclose(sample["cage_vertices"].max(axis=0), rest["cage_vertices"].max(axis=0))
+    with pytest.raises(ValueError, match="segmentation samples only"):
+        preprocess.PreprocessOptions(task="skin", stylised_variants=1)
 
 
 def _final_parameters(work_dir):

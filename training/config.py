@@ -431,6 +431,8 @@ class SegConfig(TrainConfig):
         The net's input (`cagenet_engine.specification.SEG_INPUTS`): "hks" (HKS alone, the shipped net)
         "xyz_hks" (the cage in the upright frame, `network.upright_positions`, then HKS) or
         "xyz_aligned_hks" (`network.aligned_positions`, then HKS).
+    stylised_variants : int
+        Rest-pose copies per training humanoid with stylised proportions (`augment.stylise_character`).
     xyz_scale_jitter : float
         With "xyz_hks", each step rotates the upright positions about +Z by a uniform random angle and
         scales them by a uniform factor in [1 - jitter, 1 + jitter] (0: rotation only); with
@@ -470,10 +472,13 @@ class SegConfig(TrainConfig):
     faces_per_step: int | None = None
     seg_input: str = "hks"
     xyz_scale_jitter: float = 0.1
+    stylised_variants: int = 0
 
     def __post_init__(self):
         super().__post_init__()
         self.train_eps = tuple(self.train_eps)
+        if self.stylised_variants < 0:
+            raise ValueError(f"--stylised-variants must be >= 0, got {self.stylised_variants}")
         if self.seg_input not in SEG_INPUTS:
             raise ValueError(f"--seg-input must be one of {', '.join(SEG_INPUTS)}, got {self.seg_input!r}")
         if not 0.0 <= self.xyz_scale_jitter < 1.0:
@@ -502,6 +507,12 @@ class SegConfig(TrainConfig):
             "--weight-decay",
             type=float,
             help="AdamW decoupled weight decay of the weight matrices (0: plain Adam, as shipped; not paper)",
+        )
+        parser.add_argument(
+            "--stylised-variants",
+            type=int,
+            help="rest-pose copies per training humanoid with stylised proportions (a bigger head, shorter "
+            "arms and legs: training.data.augment.stylise_character), wild-augmented (default 0)",
         )
         parser.add_argument(
             "--label-smoothing",

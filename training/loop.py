@@ -76,6 +76,7 @@ NEUTRAL_OPTION_VALUES = {
     "seg_input": "hks",
     "xyz_scale_jitter": 0.1,  # the default; it acts only with seg_input xyz_hks, which such states lack
     "init_from": None,
+    "stylised_variants": 0,
 }
 
 

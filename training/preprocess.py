@@ -65,6 +65,11 @@ class PreprocessOptions:
         Mesh vertices whose MVC rows are stored per sample (all of them for smaller meshes).
     posed_variants : int
         Posed, wild-augmented copies per character in addition to the clean rest pose (0: rest only).
+    stylised_variants : int
+        Segmentation only: rest-pose copies with stylised proportions (`augment.stylise_character`: a
+        bigger head, shorter arms and legs), wild-augmented, after the posed ones (0: none). Not in the
+        cache key as an option: the other samples do not depend on it, and each stylised sample's tag
+        holds the factors it was drawn with.
     bone_distance_resolution : int
         Voxels along the cage's longest side for `volumetric_bone_distance`.
     seed : int
@@ -86,6 +91,7 @@ class PreprocessOptions:
     k: int = 128
     max_rows: int = 4096
     posed_variants: int = 2
+    stylised_variants: int = 0
     bone_distance_resolution: int = 64
     seed: int = 0
     surface: str = "cage"
@@ -106,6 +112,8 @@ class PreprocessOptions:
             )
         if self.max_rows < 16 or self.posed_variants < 0 or self.k < 1:
             raise ValueError("max_rows must be >= 16, posed_variants >= 0 and k >= 1")
+        if self.stylised_variants < 0 or (self.stylised_variants and self.task != "seg"):
+            raise ValueError("stylised_variants must be >= 0, and is for segmentation samples only")
         if self.heat_prior and (self.task != "skin" or self.surface != "cage"):
             raise ValueError("heat_prior is for skinning samples on a cage")
 
@@ -161,8 +169,12 @@ def bone_mirror_map(
     return np.where(found, best, np.arange(len(heads))).astype(np.int64)
 
 
-def make_variants(character, options: PreprocessOptions, rng: np.random.Generator) -> list[MeshVariant]:
-    """The rest mesh plus `options.posed_variants` posed copies, each with a random wild augmentation.
+def make_variants(
+    character, options: PreprocessOptions, rng: np.random.Generator, bone_labels=None
+) -> list[MeshVariant]:
+    """The rest mesh plus `options.posed_variants` posed copies, each with a random wild augmentation,
+    then `options.stylised_variants` stylised rest-pose copies (`bone_labels`: the humanoid bone labels
+    they need), wild-augmented too.
 
     Poses are distinct sampled animation frames of the character itself (`augment.pose_character`:
     LBS with its own weights keeps the ground truth exact); characters without animation get rest-pose
@@ -174,10 +186,10 @@ def make_variants(character, options: PreprocessOptions, rng: np.random.Generato
     variants = [
         MeshVariant("rest", augment.WildMesh.from_character(character), character.heads, character.tails, -1)
     ]
-    if options.posed_variants == 0:
-        return variants
     n_frames = character.n_frames
-    frames = rng.permutation(n_frames)[: options.posed_variants] if n_frames else np.array([], np.int64)
+    frames = np.array([], np.int64)
+    if options.posed_variants and n_frames:
+        frames = rng.permutation(n_frames)[: options.posed_variants]
     for index in range(options.posed_variants):
         if index < len(frames):
             frame = int(frames[index])
@@ -195,6 +207,13 @@ def make_variants(character, options: PreprocessOptions, rng: np.random.Generato
         variants.append(
             MeshVariant(f"{tag}+wild{index}", augment.random_wild(posed, rng), heads, tails, frame)
         )
+    if options.stylised_variants and bone_labels is None:
+        raise ValueError("stylised variants need the character's humanoid bone labels")
+    for index in range(options.stylised_variants):
+        vertices, heads, tails, factors = augment.stylise_character(character, bone_labels, rng)
+        stylised = augment.WildMesh.from_arrays(vertices, character.faces, character.part_ids)
+        tag = f"stylised{index}(" + ",".join(f"{f:.3f}" for f in factors) + f")+wild{index}"
+        variants.append(MeshVariant(tag, augment.random_wild(stylised, rng), heads, tails, -1))
     return variants
 
 
@@ -304,7 +323,9 @@ def preprocess_character(character_path: Path, options: PreprocessOptions, cache
     bones = character.deform_bones()
     rest_mirror = mirror_pairs(character.vertices)
     bone_mirror = bone_mirror_map(character.heads[bones], character.tails[bones])
-    variants = make_variants(character, options, rng)
+    variants = make_variants(
+        character, options, rng, bone_labels=labelled.bone_labels if options.task == "seg" else None
+    )
     load_seconds = time.perf_counter() - loading
     records = []
     for variant in variants:
@@ -445,11 +466,13 @@ def character_name(character_path: Path) -> str:
 def _key_options(options: PreprocessOptions) -> dict:
     """The options as they enter a sample's cache key (`surface` only when it is not the default, so
     the keys of cage samples stay those of the caches built before the option existed; `heat_prior`
-    never, as it adds a file beside the sample and changes nothing in it)."""
+    never, as it adds a file beside the sample and changes nothing in it; `stylised_variants` never, as
+    a stylised sample's tag holds what it was made with and the other samples do not depend on it)."""
     fields = dataclasses.asdict(options)
     if fields["surface"] == "cage":
         del fields["surface"]
     del fields["heat_prior"]
+    del fields["stylised_variants"]
     return fields
 
 

@@ -194,6 +194,72 @@ def pose_character(character, frame):
     return vertices, heads, tails
 
 
+# `stylise_character`'s draws: the head chain scaled up uniformly about its first joint; the arm and leg
+# chains shortened along their first bone's axis about the shoulder and hip (the big-headed, short-limbed
+# proportions of the stylised characters that realistic bodies lack).
+STYLISED_HEAD_SCALE = (1.3, 1.9)
+STYLISED_ARM_LENGTH = (0.65, 1.0)
+STYLISED_LEG_LENGTH = (0.5, 0.85)
+
+
+def stylise_character(character, bone_labels, rng):
+    """The character's rest mesh and skeleton with stylised proportions, drawn from `rng`.
+
+    bone_labels : (B,) int64 `humanoid_labels` bone labels (index into SEGMENT_LABELS, -1 unlabelled).
+    Every bone whose label is head, upper_arm or upper_leg and whose parent's is not (the top of that
+    chain) gets an affine map about its head: the head scaled by a factor drawn from
+    STYLISED_HEAD_SCALE, an arm or leg shortened along its bone's axis by a factor from
+    STYLISED_ARM_LENGTH / STYLISED_LEG_LENGTH (one draw per kind, both sides alike). Each bone moves
+    with its ancestors' maps and its own, and the mesh follows by linear blend skinning with its
+    ground-truth weights, so the weights and labels stay the ground truth. Returns vertices (n,3),
+    heads (B,3), tails (B,3) float64 and the (head, arm, leg) factors drawn.
+    """
+    from cagenet_engine.specification import SEGMENT_LABELS
+    from training.data.character import blend_points
+
+    labels = np.asarray(bone_labels, dtype=np.int64)
+    if labels.shape != (character.n_bones,):
+        raise ValueError(f"bone_labels must have shape ({character.n_bones},), got {labels.shape}")
+    head, arm, leg = (SEGMENT_LABELS.index(name) for name in ("head", "upper_arm", "upper_leg"))
+    factors = {
+        head: rng.uniform(*STYLISED_HEAD_SCALE),
+        arm: rng.uniform(*STYLISED_ARM_LENGTH),
+        leg: rng.uniform(*STYLISED_LEG_LENGTH),
+    }
+    parents = np.asarray(character.parents, dtype=np.int64)
+    heads, tails = np.asarray(character.heads, np.float64), np.asarray(character.tails, np.float64)
+    matrices = np.tile(np.eye(4), (character.n_bones, 1, 1))
+    done = np.zeros(character.n_bones, bool)
+
+    def place(bone):  # parents first, without recursion (deep chains)
+        chain = []
+        while bone >= 0 and not done[bone]:
+            chain.append(bone)
+            bone = parents[bone]
+        for b in reversed(chain):
+            own = np.eye(4)
+            parent_label = labels[parents[b]] if parents[b] >= 0 else -1
+            if labels[b] in factors and parent_label != labels[b]:
+                factor = factors[labels[b]]
+                if labels[b] == head:
+                    linear = factor * np.eye(3)
+                else:
+                    axis = tails[b] - heads[b]
+                    axis = axis / max(np.linalg.norm(axis), 1e-12)
+                    linear = np.eye(3) + (factor - 1.0) * np.outer(axis, axis)
+                own[:3, :3] = linear
+                own[:3, 3] = heads[b] - linear @ heads[b]
+            matrices[b] = (matrices[parents[b]] if parents[b] >= 0 else np.eye(4)) @ own
+            done[b] = True
+
+    for bone in range(character.n_bones):
+        place(bone)
+    vertices = blend_points(character.vertices, character.weights, matrices)
+    moved_heads = np.einsum("bij,bj->bi", matrices[:, :3, :3], heads) + matrices[:, :3, 3]
+    moved_tails = np.einsum("bij,bj->bi", matrices[:, :3, :3], tails) + matrices[:, :3, 3]
+    return vertices, moved_heads, moved_tails, (factors[head], factors[arm], factors[leg])
+
+
 def _welded_vertex_normals(vertices, faces, tolerance=1e-7):
     """(n,3) unit area-weighted normals, accumulated over coincident vertices."""
     keys = np.round(vertices / tolerance).astype(np.int64)
