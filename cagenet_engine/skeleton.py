@@ -78,17 +78,7 @@ class Skeleton:
 
     def depths(self) -> np.ndarray:
         """(B,) int64: number of ancestors of every bone (0 for a root)."""
-        depth = np.full(self.n_bones, -1, dtype=np.int64)
-        for bone in range(self.n_bones):
-            chain = []
-            current = bone
-            while current != -1 and depth[current] < 0:
-                chain.append(current)
-                current = int(self.parents[current])
-            base = -1 if current == -1 else int(depth[current])
-            for offset, member in enumerate(reversed(chain), start=1):
-                depth[member] = base + offset
-        return depth
+        return _depths(self.parents)
 
     def children(self, bone: int) -> np.ndarray:
         """(k,) int64: indices of the bones whose parent is `bone`."""
@@ -198,7 +188,7 @@ def chain_tails(heads, tails, parents, *, min_length=1e-6) -> tuple[np.ndarray, 
             if np.linalg.norm(offset) > min_length * size:
                 out[bone] = heads[bone] + offset
                 derived[bone] = True
-    for bone in _topological_order(parents):
+    for bone in np.argsort(_depths(parents), kind="stable"):  # every parent before its children
         parent = parents[bone]
         if not children[bone] and parent >= 0:
             vector = out[parent] - heads[parent]
@@ -208,15 +198,22 @@ def chain_tails(heads, tails, parents, *, min_length=1e-6) -> tuple[np.ndarray, 
     return out, derived
 
 
-def _topological_order(parents) -> list:
-    """Bone indices with every parent before its children."""
-    depth = np.zeros(len(parents), dtype=np.int64)
+def _depths(parents) -> np.ndarray:
+    """(B,) int64: number of ancestors of every bone of an acyclic `parents` (0 for a root)."""
+    parents = np.asarray(parents, dtype=np.int64)
+    depth = np.full(len(parents), -1, dtype=np.int64)
     for bone in range(len(parents)):
-        parent, steps = parents[bone], 0
-        while parent >= 0 and steps <= len(parents):
-            parent, steps = parents[parent], steps + 1
-        depth[bone] = steps
-    return [int(b) for b in np.argsort(depth, kind="stable")]
+        chain = []
+        current = bone
+        while current != -1 and depth[current] < 0:
+            if len(chain) > len(parents):
+                raise ValueError(f"parents: bone {bone} lies on or above a cycle")
+            chain.append(current)
+            current = int(parents[current])
+        base = -1 if current == -1 else int(depth[current])
+        for offset, member in enumerate(reversed(chain), start=1):
+            depth[member] = base + offset
+    return depth
 
 
 def tails_follow_chains(skeleton: "Skeleton") -> bool:

@@ -644,7 +644,7 @@ def preprocess_options(config: TrainConfig, *, train_eps, validation_eps, **task
 
     Training samples: cages at each of `train_eps` (one sample per mesh variant without a cage) around
     the rest pose and ``posed_variants`` posed wild copies, at most ``max_rows`` rows. Validation
-    samples: the rest pose at `validation_eps`, at most ``validation_rows`` rows. `task_options` are
+    samples: the rest pose alone at `validation_eps`, at most ``validation_rows`` rows. `task_options` are
     the task's own fields of `PreprocessOptions`.
     """
     from training import preprocess
@@ -662,7 +662,8 @@ def preprocess_options(config: TrainConfig, *, train_eps, validation_eps, **task
         **task_options,
     )
     validation = dataclasses.replace(
-        options, eps_values=tuple(validation_eps), posed_variants=0, max_rows=config.validation_rows
+        options, eps_values=tuple(validation_eps), posed_variants=0, stylised_variants=0,
+        max_rows=config.validation_rows,
     )
     return options, validation
 

@@ -310,7 +310,7 @@ def preprocess_character(character_path: Path, options: PreprocessOptions, cache
     loading = time.perf_counter()
     character = load_character(character_path)
     name = character_name(character_path)
-    rest_face_labels = None
+    rest_face_labels = bone_labels = None
     if options.task == "seg":
         from training.data import seglabels
 
@@ -318,14 +318,13 @@ def preprocess_character(character_path: Path, options: PreprocessOptions, cache
         if not labelled.humanoid:
             return []
         rest_face_labels = seglabels.face_labels(labelled.vertex_labels, character.faces)
+        bone_labels = labelled.bone_labels
     content = character.meta.get("sha256") or _hash(character.vertices, character.faces, character.weights)
     rng = np.random.default_rng([options.seed, int(_hash(name)[:8], 16)])
     bones = character.deform_bones()
     rest_mirror = mirror_pairs(character.vertices)
     bone_mirror = bone_mirror_map(character.heads[bones], character.tails[bones])
-    variants = make_variants(
-        character, options, rng, bone_labels=labelled.bone_labels if options.task == "seg" else None
-    )
+    variants = make_variants(character, options, rng, bone_labels=bone_labels)
     load_seconds = time.perf_counter() - loading
     records = []
     for variant in variants:

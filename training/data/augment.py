@@ -183,11 +183,16 @@ def pose_character(character, frame):
     Returns posed vertices (n,3) float64 (linear blend skinning with the ground-truth weights, which
     stay the ground truth), posed heads (B,3) and tails (B,3): each bone moved by its own matrix.
     """
-    from training.data.character import blend_points
-
     if not 0 <= frame < character.n_frames:
         raise ValueError(f"frame must be in [0, {character.n_frames}) for {character.meta.get('source')}")
-    matrices = character.pose_matrices[frame]
+    return _skinned(character, character.pose_matrices[frame])
+
+
+def _skinned(character, matrices):
+    """(vertices, heads, tails) of the character's rest mesh and skeleton moved by per-bone (B,4,4)
+    `matrices`: the mesh by linear blend skinning with its ground-truth weights, each bone by its own."""
+    from training.data.character import blend_points
+
     vertices = blend_points(character.vertices, character.weights, matrices)
     heads = np.einsum("bij,bj->bi", matrices[:, :3, :3], character.heads) + matrices[:, :3, 3]
     tails = np.einsum("bij,bj->bi", matrices[:, :3, :3], character.tails) + matrices[:, :3, 3]
@@ -215,7 +220,6 @@ def stylise_character(character, bone_labels, rng):
     heads (B,3), tails (B,3) float64 and the (head, arm, leg) factors drawn.
     """
     from cagenet_engine.specification import SEGMENT_LABELS
-    from training.data.character import blend_points
 
     labels = np.asarray(bone_labels, dtype=np.int64)
     if labels.shape != (character.n_bones,):
@@ -226,6 +230,7 @@ def stylise_character(character, bone_labels, rng):
         arm: rng.uniform(*STYLISED_ARM_LENGTH),
         leg: rng.uniform(*STYLISED_LEG_LENGTH),
     }
+    # the raw arrays, not `character.skeleton()`: a bone that deforms nothing may have zero length
     parents = np.asarray(character.parents, dtype=np.int64)
     heads, tails = np.asarray(character.heads, np.float64), np.asarray(character.tails, np.float64)
     matrices = np.tile(np.eye(4), (character.n_bones, 1, 1))
@@ -254,10 +259,7 @@ def stylise_character(character, bone_labels, rng):
 
     for bone in range(character.n_bones):
         place(bone)
-    vertices = blend_points(character.vertices, character.weights, matrices)
-    moved_heads = np.einsum("bij,bj->bi", matrices[:, :3, :3], heads) + matrices[:, :3, 3]
-    moved_tails = np.einsum("bij,bj->bi", matrices[:, :3, :3], tails) + matrices[:, :3, 3]
-    return vertices, moved_heads, moved_tails, (factors[head], factors[arm], factors[leg])
+    return (*_skinned(character, matrices), (factors[head], factors[arm], factors[leg]))
 
 
 def _welded_vertex_normals(vertices, faces, tolerance=1e-7):

@@ -293,7 +293,7 @@ def score_skinning(result, mesh, target, frames):
 def evaluate_skinning(characters, split, args):
     """Measure every (character, variant, method) not yet in skinning.jsonl; returns all rows."""
     path = args.out / "skinning.jsonl"
-    tails = getattr(args, "tails", "child")
+    tails = args.tails
     stored = store.read_rows(path)
     check_tails(stored, tails, path)
     done = {(r["character"], r["variant"], r["method"]) for r in stored}
@@ -360,7 +360,7 @@ def evaluate_segmentation(characters, split, args):
     from training.data.seglabels import face_labels as target_face_labels
 
     path = args.out / "segmentation.jsonl"
-    tails = getattr(args, "tails", "child")
+    tails = args.tails
     stored = store.read_rows(path)
     check_tails(stored, tails, path)
     done = {(r["character"], r["variant"], r["method"]) for r in stored}

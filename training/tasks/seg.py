@@ -18,7 +18,6 @@ The best epoch is the one of the lowest validation error (1 - face accuracy).
 
 from __future__ import annotations
 
-import dataclasses
 from collections import defaultdict
 from pathlib import Path
 
@@ -40,11 +39,10 @@ def preprocess_options(config: SegConfig):
     offset, validation at `test_eps`."""
     # without a cage there is no offset to augment: one sample per mesh variant
     train_eps = (config.test_eps,) if config.no_cage else config.train_eps
-    training, validation = dataset.preprocess_options(
+    return dataset.preprocess_options(
         config, train_eps=train_eps, validation_eps=(config.test_eps,),
         stylised_variants=config.stylised_variants,
     )
-    return training, dataclasses.replace(validation, stylised_variants=0)
 
 
 def training_groups(records: list[dict]) -> list[list[dict]]:
