@@ -342,6 +342,42 @@ class _Network:
             )
 
 
+# The seg net's cage logits are smoothed by implicit diffusion over this time (unit-sphere frame) before
+# they are mapped to the mesh (`smooth_cage_logits`): fewer stray faces at part boundaries and on thin
+# cage regions. Chosen on the 15 validation humanoids (face accuracy, raw -> smoothed), measured on
+# several checkpoints so that the choice is not one net's noise: see docs/RESULTS.md "Segmentation".
+SEG_SMOOTHING_TIME = 0.003
+
+
+def check_smoothing_time(time) -> float:
+    """`time` as a float, or ValueError when it is not a finite number >= 0."""
+    try:
+        value = float(time)
+    except (TypeError, ValueError):
+        raise ValueError(f"smoothing time must be a number >= 0, got {time!r}") from None
+    if not np.isfinite(value) or value < 0:
+        raise ValueError(f"smoothing time must be a finite number >= 0, got {time!r}")
+    return value
+
+
+def smooth_cage_logits(operators: CageOperators, logits, time: float = SEG_SMOOTHING_TIME) -> np.ndarray:
+    """(c, L) float64 logits after implicit heat diffusion for `time` on the cage: solves
+    (M + time L) y = M x, with M the lumped mass and L the cotangent Laplacian of `operators`; time 0
+    returns the logits unchanged. A soup's cage is one manifold surface, so this works where the mesh
+    itself has no connectivity."""
+    import scipy.sparse
+    import scipy.sparse.linalg
+
+    x = np.asarray(logits, dtype=np.float64)
+    time = check_smoothing_time(time)
+    if x.ndim != 2 or x.shape[0] != operators.n_vertices:
+        raise ValueError(f"logits: expected ({operators.n_vertices}, L) to match the cage, got {x.shape}")
+    if time == 0:
+        return x.copy()
+    system = scipy.sparse.diags(operators.mass) + time * operators.laplacian
+    return scipy.sparse.linalg.splu(scipy.sparse.csc_matrix(system)).solve(operators.mass[:, None] * x)
+
+
 class SegNet(_Network):
     """Segmentation: CageOperators -> (c, 8) logits over pipeline.SEGMENT_LABELS (before mapping to mesh).
 

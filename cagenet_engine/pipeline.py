@@ -33,13 +33,16 @@ from .humanoid import humanoid_labels
 from .mesh import normalise_unit_box, validate_mesh
 from .mvc import CageBinding
 from .network import (
+    SEG_SMOOTHING_TIME,
     FixedSkinNet,
     SegNet,
     SkinNet,
+    check_smoothing_time,
     fixed_skin_features,
     load_network,
     segmentation_features,
     skin_features,
+    smooth_cage_logits,
 )
 from .operators import CageOperators
 from .rigid import rigid_part_weights
@@ -615,6 +618,7 @@ def segment(
     progress: Callable[[str, float], object] | None = None,
     cache_dir=None,
     checkpoint=None,
+    smoothing: float = SEG_SMOOTHING_TIME,
     return_info: bool = False,
 ):
     """(n,) int64 part label of every mesh vertex, an index into SEGMENT_LABELS.
@@ -635,6 +639,9 @@ def segment(
         Cage offset in unit-box units; the paper tests segmentation at 0.005.
     checkpoint : path, optional
         'NAME' of a "seg" checkpoint; default the shipped `checkpoints/seg`.
+    smoothing : float
+        Diffusion time by which the network's cage logits are smoothed before they are mapped to the mesh
+        (`network.smooth_cage_logits`; 0 maps them as the network gives them). Not used with a skeleton.
 
     Returns
     -------
@@ -644,6 +651,7 @@ def segment(
     network, and "armature" (the reason a skeleton given was not used) when it fell back.
     """
     armature_reason = None
+    smoothing = check_smoothing_time(smoothing)
     if skeleton is not None:
         labels, info = _armature_segment(vertices, faces, skeleton, part_ids, progress)
         if labels is not None:
@@ -666,7 +674,7 @@ def segment(
     # "xyz_hks" nets read the cage in the upright frame: up is +Z of the vertices given (world space)
     features = segmentation_features(operators, cage.vertices, seg_input=network.seg_input)
     stages.start("network")
-    cage_logits = network(operators, features)
+    cage_logits = smooth_cage_logits(operators, network(operators, features), smoothing)
     stages.start("mapping")
     mesh_logits = _map_to_mesh(V_unit, cage, cage_logits)
     stages.start("postprocess")

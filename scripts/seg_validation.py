@@ -2,6 +2,8 @@
 
     .venv/bin/python scripts/seg_validation.py cagenet_engine/checkpoints/seg out/training/seg_hks/seg \
         out/training/seg_xyz/seg --split out/training/split_seg_humanoid.json --json out/seg_compare.json
+    .venv/bin/python scripts/seg_validation.py cagenet_engine/checkpoints/seg \
+        --split out/training/split_seg_humanoid.json --smoothing 0,0.001,0.003,0.005
 
 Every checkpoint runs on the same validation samples (the training runs' own: the rest pose at the
 validation offset, read from the preprocessing cache, built there if missing) through
@@ -40,6 +42,10 @@ def main(argv=None) -> dict:
         "--rotations", default="0", help="degrees about +Z to turn every character by, comma-separated: "
         "one column per checkpoint and angle (an HKS net's input does not change)"
     )
+    parser.add_argument(
+        "--smoothing", default="0", help="smoothing times of the cage logits (`segment`'s smoothing; 0: raw, "
+        "as the training runs select their best epoch), comma-separated: one column per checkpoint and time"
+    )
     args, rest = parser.parse_known_args(argv)
 
     import torch
@@ -61,12 +67,15 @@ def main(argv=None) -> dict:
     ids = split.ids
     results = {}
     angles = [float(a) for a in args.rotations.split(",")]
+    times = [float(t) for t in args.smoothing.split(",")]
     for path in args.checkpoints:
         model, _ = load_model(path, kind="seg")
         for angle in angles:
-            metrics = seg.validation_metrics(model, val_set, rotation=np.radians(angle))
-            column = str(path) if angle == 0 else f"{path} @{angle:g}deg"
-            results[column] = {"seg_input": model.seg_input, "per_character": metrics["per_character"]}
+            for time in times:
+                metrics = seg.validation_metrics(model, val_set, rotation=np.radians(angle), smoothing=time)
+                column = str(path) + (f" @{angle:g}deg" if angle else "")
+                column += f" smoothed {time:g}" if time else ""
+                results[column] = {"seg_input": model.seg_input, "per_character": metrics["per_character"]}
     characters = sorted(next(iter(results.values()))["per_character"], key=lambda n: ids[n])
     sources = split.sources
     header = "| validation humanoid | source | style | " + " | ".join(results) + " |"

@@ -261,3 +261,53 @@ def test_the_shipped_seg_net_reads_positions_and_credits_its_data():
     assert net.seg_input == "xyz_hks"
     licences = net.metadata["training"]["licences"]
     assert licences["0ad"]["licence"] == "CC-BY-SA-3.0" and licences["0ad"]["characters"] > 0
+
+
+def test_smoothing_the_cage_logits_keeps_constants_tends_to_the_mean_and_checks_its_time():
+    from cagenet_engine.network import SEG_SMOOTHING_TIME, smooth_cage_logits
+
+    vertices, faces = tall_sphere()
+    operators = CageOperators.compute(vertices, faces, k=K)
+    c = operators.n_vertices
+    rng = np.random.default_rng(3)
+    logits = rng.normal(size=(c, 8))
+    np.testing.assert_array_equal(smooth_cage_logits(operators, logits, 0.0), logits)
+    # diffusion keeps a constant field and the mass-weighted mean of any field
+    constant = np.tile(np.arange(8.0), (c, 1))
+    np.testing.assert_allclose(smooth_cage_logits(operators, constant, 0.05), constant, atol=1e-9)
+    smoothed = smooth_cage_logits(operators, logits)  # the shipped time
+    np.testing.assert_allclose(operators.mass @ smoothed, operators.mass @ logits, rtol=1e-9, atol=1e-9)
+    # it smooths: the Dirichlet energy falls, more for a longer time, and a very long one leaves the mean
+    def energy(x):
+        return float(np.einsum("ij,ij->", x, operators.laplacian @ x))
+    longer = smooth_cage_logits(operators, logits, 10 * SEG_SMOOTHING_TIME)
+    assert energy(longer) < energy(smoothed) < energy(logits)
+    mean = operators.mass @ logits / operators.mass.sum()
+    np.testing.assert_allclose(smooth_cage_logits(operators, logits, 1e6), np.tile(mean, (c, 1)), atol=1e-4)
+    for bad in (-0.1, float("nan"), float("inf"), "soft", None):
+        with pytest.raises(ValueError, match="smoothing time must be"):
+            smooth_cage_logits(operators, logits, bad)
+    with pytest.raises(ValueError, match=r"logits: expected \(%d, L\)" % c):
+        smooth_cage_logits(operators, logits[:-1])
+
+
+def test_segment_smooths_the_network_logits_and_refuses_a_bad_time_before_any_work(tmp_path, monkeypatch):
+    monkeypatch.setenv("CAGENET_MVC_BACKEND", "numpy")
+    torch = pytest.importorskip("torch")
+    model = pytest.importorskip("training.model")
+    torch.manual_seed(0)
+    path = tmp_path / "seg_xyz"
+    model.export_checkpoint(model.SegNet(k=K, seg_input="xyz_hks").float(), path, {"training": {"smoke": True}})
+    mesh_vertices, mesh_faces = perturbed_sphere(200, seed=2)
+    mesh_vertices = mesh_vertices * np.array([0.3, 0.3, 1.0])
+    options = {"cage_faces": 200, "eps": 0.02, "checkpoint": path, "return_info": True}
+    _, raw = pipeline.segment(mesh_vertices, mesh_faces, smoothing=0.0, **options)
+    _, smoothed = pipeline.segment(mesh_vertices, mesh_faces, **options)
+    _, stronger = pipeline.segment(mesh_vertices, mesh_faces, smoothing=0.5, **options)
+    spread = [float(np.ptp(info["vertex_logits"], axis=0).max()) for info in (raw, smoothed, stronger)]
+    assert spread[0] > spread[1] > spread[2]
+    seen = []
+    with pytest.raises(ValueError, match="smoothing time must be a finite number >= 0"):
+        pipeline.segment(mesh_vertices, mesh_faces, smoothing=-1.0, progress=lambda s, f: seen.append(s),
+                         **options)
+    assert seen == []

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cagenet_engine.network import segmentation_features
+from cagenet_engine.network import segmentation_features, smooth_cage_logits
 from cagenet_engine.specification import UPRIGHT_FEATURE_NAMES, default_architecture
 from training import dataset
 from training.config import SegConfig
@@ -150,30 +150,37 @@ def step_loss_factory(config: SegConfig, device: torch.device):
 
 
 @torch.no_grad()
-def predict_faces(model, sample, rotation: float = 0.0) -> np.ndarray:
+def predict_faces(model, sample, rotation: float = 0.0, smoothing: float = 0.0) -> np.ndarray:
     """(m_s,) int64 predicted label of each stored face (eval mode), the character turned by `rotation`
-    radians about +Z first (which changes the input of an "xyz_hks" net only)."""
+    radians about +Z first (which changes the input of an "xyz_hks" net only), the cage logits smoothed
+    by `smoothing` (`cagenet_engine.network.smooth_cage_logits`, as `segment` does; 0: raw, as the
+    training runs select their best epoch)."""
     model.eval()
     features = sample_features(sample, model.seg_input)
     if rotation and model.seg_input == "xyz_hks":  # the other inputs do not change when it turns
         features = rotate_upright(features, rotation)
     logits = model(sample["operators"], features)
+    if smoothing:
+        smoothed = smooth_cage_logits(sample["cage_operators"], logits.double().cpu().numpy(), smoothing)
+        logits = torch.as_tensor(smoothed, dtype=logits.dtype, device=logits.device)
     vertex_logits = mesh_logits(sample, np.arange(len(sample["arrays"]["rows"])), logits)
     faces = torch.as_tensor(sample["arrays"]["face_rows"], device=logits.device)
     return faces_from_vertex_logits(vertex_logits, faces).argmax(dim=1).cpu().numpy()
 
 
-def validation_metrics(model, val_set: CageSampleDataset, rotation: float = 0.0) -> dict:
+def validation_metrics(
+    model, val_set: CageSampleDataset, rotation: float = 0.0, smoothing: float = 0.0
+) -> dict:
     """Face accuracy per validation mesh (eps 0.005 cages), averaged over meshes; error = 1 - accuracy.
 
     ``per_character`` maps each validation mesh's character to its accuracy (kept in the checkpoint
     metadata, not in log.csv). `rotation`: turn every character by this many radians about +Z first
-    (`predict_faces`).
+    (`predict_faces`); `smoothing`: the cage logits' smoothing time (`predict_faces`).
     """
     per_character = {}
     for index in range(len(val_set)):
         sample = val_set[index]
-        predicted = predict_faces(model, sample, rotation)
+        predicted = predict_faces(model, sample, rotation, smoothing)
         per_character[sample["record"]["character"]] = float(
             np.mean(predicted == sample["arrays"]["face_labels"])
         )
