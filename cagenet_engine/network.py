@@ -382,6 +382,11 @@ class SegNet(_Network):
     """Segmentation: CageOperators -> (c, 8) logits over pipeline.SEGMENT_LABELS (before mapping to mesh).
 
     `seg_input` ("hks" or "xyz_hks") is read from the checkpoint's metadata["input"]["vertex_features"].
+
+    An ensemble: a checkpoint whose metadata has "ensemble": {"members": ["NAME", ...], ...} names further
+    seg checkpoints beside it (same folder, same architecture and input), trained like it at other seeds.
+    `from_checkpoint` loads them too, and the logits are the mean of all the nets' logits (`members`
+    holds the trunks, this checkpoint's first).
     """
 
     kind = "seg"
@@ -389,6 +394,45 @@ class SegNet(_Network):
     def __init__(self, arrays: dict, metadata: dict, *, dtype=np.float64):
         super().__init__(arrays, metadata, dtype=dtype)
         self.seg_input = seg_input_of(metadata)
+        self.members = [self.trunk]
+
+    @classmethod
+    def from_checkpoint(cls, path, *, dtype=np.float64):
+        """Load `path`, and the members it names when it is an ensemble (see the class docstring)."""
+        network = super().from_checkpoint(path, dtype=dtype)
+        network.add_ensemble_members(path, dtype=dtype)
+        return network
+
+    def add_ensemble_members(self, path, *, dtype=np.float64) -> None:
+        """Load the members that this net's metadata["ensemble"] names, from the folder of `path`."""
+        from .checkpoint import checkpoint_paths
+
+        ensemble = self.metadata.get("ensemble")
+        if ensemble is None:
+            return
+        names = ensemble.get("members") if isinstance(ensemble, dict) else None
+        if not isinstance(names, list) or not names or not all(isinstance(n, str) and n for n in names):
+            raise CheckpointError(
+                f"checkpoint {path}: metadata 'ensemble' must be "
+                f"{{\"members\": [checkpoint names beside it]}}, got {ensemble!r}"
+            )
+        folder = checkpoint_paths(path)[0].parent
+        for name in names:
+            if "/" in name or "\\" in name or name.startswith("."):
+                raise CheckpointError(
+                    f"checkpoint {path}: ensemble member {name!r} must be a checkpoint name in its folder"
+                )
+            arrays, metadata = load_checkpoint(folder / name, kind=self.kind)
+            if metadata.get("ensemble") is not None:
+                raise CheckpointError(f"ensemble member {folder / name} is an ensemble itself")
+            for key, value in (("architecture", self.architecture), ("input", self.metadata["input"])):
+                if metadata[key] != value:
+                    raise CheckpointError(
+                        f"ensemble member {folder / name}: its {key} differs from {path}'s; the members of "
+                        "an ensemble are one configuration trained at several seeds"
+                    )
+            params = {key: np.asarray(value, dtype=dtype) for key, value in arrays.items()}
+            self.members.append(DiffusionNet(params, metadata["architecture"]["trunk"]))
 
     def features(self, operators: CageOperators, cage_vertices=None) -> np.ndarray:
         """`segmentation_features` of this net's input: (c,16), or (c,19) from the cage's vertices."""
@@ -404,7 +448,9 @@ class SegNet(_Network):
                     "cage_vertices, ...) (see SegNet.features)"
                 )
             features = self.features(operators)
-        return self.trunk(operators, features)
+        if len(self.members) == 1:
+            return self.trunk(operators, features)
+        return sum(trunk(operators, features) for trunk in self.members) / len(self.members)
 
 
 class SkinNet(_Network):
@@ -482,4 +528,11 @@ _NETWORKS = {"seg": SegNet, "skin": SkinNet, "skin_fixed": FixedSkinNet}
 def load_network(path, *, dtype=np.float64):
     """Load a checkpoint into the numpy network of its kind: SegNet, SkinNet or FixedSkinNet."""
     arrays, metadata = load_checkpoint(path)
-    return _NETWORKS[metadata["kind"]](arrays, metadata, dtype=dtype)
+    network = _NETWORKS[metadata["kind"]](arrays, metadata, dtype=dtype)
+    if isinstance(network, SegNet):
+        network.add_ensemble_members(path, dtype=dtype)
+    elif metadata.get("ensemble") is not None:
+        raise CheckpointError(
+            f"checkpoint {path}: only seg checkpoints can be ensembles ('ensemble' in its metadata)"
+        )
+    return network

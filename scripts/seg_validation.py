@@ -4,6 +4,8 @@
         out/training/seg_xyz/seg --split out/training/split_seg_humanoid.json --json out/seg_compare.json
     .venv/bin/python scripts/seg_validation.py cagenet_engine/checkpoints/seg \
         --split out/training/split_seg_humanoid.json --smoothing 0,0.001,0.003,0.005
+    .venv/bin/python scripts/seg_validation.py cagenet_engine/checkpoints/seg out/training/seg48_seed1/seg \
+        out/training/seg48_seed2/seg --ensemble --split out/training/split_seg_humanoid.json
 
 Every checkpoint runs on the same validation samples (the training runs' own: the rest pose at the
 validation offset, read from the preprocessing cache, built there if missing) through
@@ -46,6 +48,10 @@ def main(argv=None) -> dict:
         "--smoothing", default="0", help="smoothing times of the cage logits (`segment`'s smoothing; 0: raw, "
         "as the training runs select their best epoch), comma-separated: one column per checkpoint and time"
     )
+    parser.add_argument(
+        "--ensemble", action="store_true", help="also score all the checkpoints given as one ensemble (the "
+        "mean of their logits, as an ensemble checkpoint runs in `segment`): a column per angle and time"
+    )
     args, rest = parser.parse_known_args(argv)
 
     import torch
@@ -68,14 +74,17 @@ def main(argv=None) -> dict:
     results = {}
     angles = [float(a) for a in args.rotations.split(",")]
     times = [float(t) for t in args.smoothing.split(",")]
-    for path in args.checkpoints:
-        model, _ = load_model(path, kind="seg")
+    nets = {str(path): load_model(path, kind="seg")[0] for path in args.checkpoints}
+    if args.ensemble:
+        nets[f"ensemble of {len(args.checkpoints)}"] = list(nets.values())
+    for path, model in nets.items():
+        seg_input = model[0].seg_input if isinstance(model, list) else model.seg_input
         for angle in angles:
             for time in times:
                 metrics = seg.validation_metrics(model, val_set, rotation=np.radians(angle), smoothing=time)
                 column = str(path) + (f" @{angle:g}deg" if angle else "")
                 column += f" smoothed {time:g}" if time else ""
-                results[column] = {"seg_input": model.seg_input, "per_character": metrics["per_character"]}
+                results[column] = {"seg_input": seg_input, "per_character": metrics["per_character"]}
     characters = sorted(next(iter(results.values()))["per_character"], key=lambda n: ids[n])
     sources = split.sources
     header = "| validation humanoid | source | style | " + " | ".join(results) + " |"

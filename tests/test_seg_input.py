@@ -261,6 +261,15 @@ def test_the_shipped_seg_net_reads_positions_and_credits_its_data():
     assert net.seg_input == "xyz_hks"
     licences = net.metadata["training"]["licences"]
     assert licences["0ad"]["licence"] == "CC-BY-SA-3.0" and licences["0ad"]["characters"] > 0
+    # an ensemble of seeds of one configuration: its members saw the same characters, so the credits
+    # of the first cover them all
+    members = net.metadata.get("ensemble", {}).get("members", [])
+    assert len(net.members) == len(members) + 1
+    folder = pipeline.DEFAULT_SEG_CHECKPOINT.parent
+    for member in members:
+        _, metadata = checkpoint_io.load_checkpoint(folder / member, kind="seg")
+        assert metadata["training"]["training_sources"] == net.metadata["training"]["training_sources"]
+        assert metadata["training"]["licences"] == licences
 
 
 def test_smoothing_the_cage_logits_keeps_constants_tends_to_the_mean_and_checks_its_time():
@@ -311,3 +320,105 @@ def test_segment_smooths_the_network_logits_and_refuses_a_bad_time_before_any_wo
         pipeline.segment(mesh_vertices, mesh_faces, smoothing=-1.0, progress=lambda s, f: seen.append(s),
                          **options)
     assert seen == []
+
+
+def _seg_checkpoints(tmp_path, count, seg_input="xyz_hks"):
+    """`count` smoke seg checkpoints of one configuration at other seeds: [(path, torch net)]."""
+    torch = pytest.importorskip("torch")
+    model = pytest.importorskip("training.model")
+    made = []
+    for seed in range(count):
+        torch.manual_seed(seed)
+        net = model.SegNet(k=K, seg_input=seg_input).float()
+        path = tmp_path / f"seg_{seed}"
+        model.export_checkpoint(net, path, {"training": {"smoke": True, "train_seed": seed}})
+        made.append((path, net))
+    return made
+
+
+def _make_ensemble(main, members):
+    arrays, metadata = checkpoint_io.load_checkpoint(main)
+    metadata = {key: value for key, value in metadata.items() if key != "format_version"}
+    checkpoint_io.save_checkpoint(main, arrays, {**metadata, "ensemble": {"members": members}})
+
+
+def test_an_ensemble_checkpoint_runs_the_mean_of_its_members_logits(tmp_path, monkeypatch):
+    monkeypatch.setenv("CAGENET_MVC_BACKEND", "numpy")
+    made = _seg_checkpoints(tmp_path, 3)
+    vertices, faces = tall_sphere()
+    operators = CageOperators.compute(vertices, faces, k=K)
+    singles = [SegNet.from_checkpoint(path) for path, _ in made]
+    features = singles[0].features(operators, vertices)
+    logits = [net(operators, features) for net in singles]
+    assert np.abs(logits[0] - logits[1]).max() > 1e-3  # other seeds, other nets
+    _make_ensemble(made[0][0], ["seg_1", "seg_2"])
+    ensemble = SegNet.from_checkpoint(made[0][0])
+    assert len(ensemble.members) == 3
+    np.testing.assert_allclose(ensemble(operators, features), np.mean(logits, axis=0), atol=1e-10)
+    from cagenet_engine.network import load_network
+
+    assert len(load_network(made[0][0]).members) == 3  # the pipeline's loader reads the members too
+    # segment runs the ensemble: its vertex logits are those of the mean, not of the first net alone
+    mesh_vertices, mesh_faces = perturbed_sphere(200, seed=2)
+    mesh_vertices = mesh_vertices * np.array([0.3, 0.3, 1.0])
+    options = {"cage_faces": 200, "eps": 0.02, "return_info": True, "smoothing": 0.0}
+    _, together = pipeline.segment(mesh_vertices, mesh_faces, checkpoint=made[0][0], **options)
+    _, alone = pipeline.segment(mesh_vertices, mesh_faces, checkpoint=made[1][0], **options)
+    assert np.abs(together["vertex_logits"] - alone["vertex_logits"]).max() > 1e-4
+    # the training side's validation scores a list of nets as the same mean (a sample whose rows of P
+    # are the cage's own vertices)
+    torch = pytest.importorskip("torch")
+    model = pytest.importorskip("training.model")
+    seg_task = pytest.importorskip("training.tasks.seg")
+    c = operators.n_vertices
+    sample = {
+        "operators": model.TorchOperators.from_numpy(operators, dtype=torch.float32),
+        "cage_operators": operators,
+        "tensors": {"hks": torch.zeros((c, 1), dtype=torch.float32)},
+        "arrays": {"cage_vertices": vertices, "rows": np.arange(c), "face_rows": faces},
+        "mvc": np.eye(c),
+    }
+    nets = [net.float() for _, net in made]
+    expected = np.mean(logits, axis=0)[faces].mean(axis=1).argmax(axis=1)
+    predicted = seg_task.predict_faces(nets, sample)
+    assert np.mean(predicted == expected) > 0.99  # float32 against float64: near-ties may differ
+    assert np.mean(seg_task.predict_faces(nets[1], sample) == expected) < np.mean(predicted == expected)
+
+
+def test_bad_ensembles_are_refused_by_name(tmp_path):
+    made = _seg_checkpoints(tmp_path, 2)
+    main = made[0][0]
+    for members, message in (
+        (["seg_9"], "does not exist"),
+        (["../seg_1"], "must be a checkpoint name in its folder"),
+        ([], "metadata 'ensemble' must be"),
+        ("seg_1", "metadata 'ensemble' must be"),
+    ):
+        _make_ensemble(main, members)
+        with pytest.raises(CheckpointError, match=message):
+            SegNet.from_checkpoint(main)
+    # another input is another configuration
+    (other, _), = _seg_checkpoints(tmp_path / "hks", 1, seg_input="hks")
+    for suffix in (".npz", ".json"):
+        (tmp_path / f"seg_hks{suffix}").write_bytes(other.with_name(other.name + suffix).read_bytes())
+    _make_ensemble(main, ["seg_hks"])
+    with pytest.raises(CheckpointError, match="its architecture differs"):
+        SegNet.from_checkpoint(main)
+    # a member that is an ensemble itself
+    _make_ensemble(made[1][0], ["seg_0"])
+    _make_ensemble(main, ["seg_1"])
+    with pytest.raises(CheckpointError, match="is an ensemble itself"):
+        SegNet.from_checkpoint(main)
+
+
+def test_the_training_table_lists_an_ensemble_and_each_of_its_nets(tmp_path):
+    tables = pytest.importorskip("training.evaluation.tables")
+    made = _seg_checkpoints(tmp_path, 3)
+    arrays, metadata = checkpoint_io.load_checkpoint(made[0][0])
+    metadata = {key: value for key, value in metadata.items() if key != "format_version"}
+    ensemble = {"members": ["seg_1", "seg_2"], "validation": {"accuracy": {"ensemble of 3": 0.8125}}}
+    checkpoint_io.save_checkpoint(made[0][0], arrays, {**metadata, "ensemble": ensemble})
+    table = tables.training_table(seg_checkpoint=made[0][0])
+    assert "| seg: ensemble of 3 nets" in table and "accuracy 0.812 |" in table
+    assert all(f"| seg, member {i} |" in table for i in range(3))
+    assert "| seg, member 3 |" not in table

@@ -320,16 +320,31 @@ def training_table(skin_checkpoint=None, seg_checkpoint=None, nocage_checkpoints
         "|---|---|---|---|---|---|---|---|",
     ]
     present = [(n, c) for n, c in nocage_checkpoints if has_checkpoint(c)]
-    for name, checkpoint in (
+    queue = [
         ("skin", skin_checkpoint or DEFAULT_SKIN_CHECKPOINT),
         ("seg", seg_checkpoint or DEFAULT_SEG_CHECKPOINT),
         *present,
-    ):
+    ]
+    while queue:
+        name, checkpoint = queue.pop(0)
         try:
             _, metadata = load_checkpoint(checkpoint)
         except CheckpointError as error:
             lines.append(f"| {name} | not available ({error}) | | | | | | |")
             continue
+        ensemble = metadata.get("ensemble")
+        if isinstance(ensemble, dict) and ensemble.get("members"):
+            # an ensemble: a row for it (its validation), then one per net, this checkpoint's first
+            members = ensemble["members"]
+            measured = (ensemble.get("validation") or {}).get("accuracy", {})
+            together = [v for k, v in measured.items() if k.startswith("ensemble")]
+            lines.append(
+                f"| {name}: ensemble of {len(members) + 1} nets (the mean of their logits), the rows below | "
+                "| | | | | | " + (f"accuracy {together[0]:.3f} |" if together else "|")
+            )
+            folder = Path(checkpoint).parent
+            queue[:0] = [(f"{name}, member {i}", folder / m) for i, m in enumerate(members, start=1)]
+            name = f"{name}, member 0"
         training = metadata.get("training") or {}
         hyper = training.get("hyper_parameters", {})
         data = training.get("data", {})

@@ -154,12 +154,18 @@ def predict_faces(model, sample, rotation: float = 0.0, smoothing: float = 0.0) 
     """(m_s,) int64 predicted label of each stored face (eval mode), the character turned by `rotation`
     radians about +Z first (which changes the input of an "xyz_hks" net only), the cage logits smoothed
     by `smoothing` (`cagenet_engine.network.smooth_cage_logits`, as `segment` does; 0: raw, as the
-    training runs select their best epoch)."""
-    model.eval()
-    features = sample_features(sample, model.seg_input)
-    if rotation and model.seg_input == "xyz_hks":  # the other inputs do not change when it turns
+    training runs select their best epoch). `model` may be a list of nets of one input: an ensemble, whose
+    logits are the mean of theirs (as `cagenet_engine.network.SegNet` runs an ensemble checkpoint)."""
+    models = list(model) if isinstance(model, (list, tuple)) else [model]
+    if len({m.seg_input for m in models}) != 1:
+        raise ValueError("the nets of an ensemble must take one seg input")
+    seg_input = models[0].seg_input
+    features = sample_features(sample, seg_input)
+    if rotation and seg_input == "xyz_hks":  # the other inputs do not change when it turns
         features = rotate_upright(features, rotation)
-    logits = model(sample["operators"], features)
+    for net in models:
+        net.eval()
+    logits = sum(net(sample["operators"], features) for net in models) / len(models)
     if smoothing:
         smoothed = smooth_cage_logits(sample["cage_operators"], logits.double().cpu().numpy(), smoothing)
         logits = torch.as_tensor(smoothed, dtype=logits.dtype, device=logits.device)
