@@ -296,7 +296,7 @@ def test_smoothing_the_cage_logits_keeps_constants_tends_to_the_mean_and_checks_
     for bad in (-0.1, float("nan"), float("inf"), "soft", None):
         with pytest.raises(ValueError, match="smoothing time must be"):
             smooth_cage_logits(operators, logits, bad)
-    with pytest.raises(ValueError, match=r"logits: expected \(%d, L\)" % c):
+    with pytest.raises(ValueError, match=rf"logits: expected \({c}, L\)"):
         smooth_cage_logits(operators, logits[:-1])
 
 
@@ -306,7 +306,8 @@ def test_segment_smooths_the_network_logits_and_refuses_a_bad_time_before_any_wo
     model = pytest.importorskip("training.model")
     torch.manual_seed(0)
     path = tmp_path / "seg_xyz"
-    model.export_checkpoint(model.SegNet(k=K, seg_input="xyz_hks").float(), path, {"training": {"smoke": True}})
+    net = model.SegNet(k=K, seg_input="xyz_hks").float()
+    model.export_checkpoint(net, path, {"training": {"smoke": True}})
     mesh_vertices, mesh_faces = perturbed_sphere(200, seed=2)
     mesh_vertices = mesh_vertices * np.array([0.3, 0.3, 1.0])
     options = {"cage_faces": 200, "eps": 0.02, "checkpoint": path, "return_info": True}
