@@ -384,7 +384,8 @@ class SegNet(_Network):
     `seg_input` ("hks" or "xyz_hks") is read from the checkpoint's metadata["input"]["vertex_features"].
 
     An ensemble: a checkpoint whose metadata has "ensemble": {"members": ["NAME", ...], ...} names further
-    seg checkpoints beside it (same folder, same architecture and input), trained like it at other seeds.
+    seg checkpoints beside it (same folder, same architecture and input), trained on the same characters
+    at other seeds or with other augmentations.
     `from_checkpoint` loads them too, and the logits are the mean of all the nets' logits (`members`
     holds the trunks, this checkpoint's first).
     """
@@ -429,7 +430,7 @@ class SegNet(_Network):
                 if metadata[key] != value:
                     raise CheckpointError(
                         f"ensemble member {folder / name}: its {key} differs from {path}'s; the members of "
-                        "an ensemble are one configuration trained at several seeds"
+                        "an ensemble share one architecture and input"
                     )
             params = {key: np.asarray(value, dtype=dtype) for key, value in arrays.items()}
             self.members.append(DiffusionNet(params, metadata["architecture"]["trunk"]))

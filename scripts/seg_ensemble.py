@@ -1,4 +1,4 @@
-"""Make an ensemble seg checkpoint: one configuration trained at several seeds, run as the mean of the logits.
+"""Make an ensemble seg checkpoint: nets trained on the same characters, run as the mean of their logits.
 
     .venv/bin/python scripts/seg_ensemble.py out/training/seg48_xyz/seg out/training/seg48_seed1/seg \
         out/training/seg48_seed2/seg --split out/training/split_seg_humanoid.json \
@@ -10,7 +10,8 @@ beside it, each a whole checkpoint with its own training metadata. OUT's metadat
 loads), and the validation face accuracy of every net alone and of the ensemble, measured here on the
 split's validation humanoids by `scripts/seg_validation.py --ensemble` (raw logits: the measure the
 training runs select their best epoch by). The nets must share architecture, input and training
-characters (the same data at other seeds), so that the licences and credits of OUT cover them all.
+characters (other seeds, other augmentations of the same data), so that the licences and credits of OUT
+cover them all.
 """
 
 from __future__ import annotations

@@ -261,7 +261,7 @@ def test_the_shipped_seg_net_reads_positions_and_credits_its_data():
     assert net.seg_input == "xyz_hks"
     licences = net.metadata["training"]["licences"]
     assert licences["0ad"]["licence"] == "CC-BY-SA-3.0" and licences["0ad"]["characters"] > 0
-    # an ensemble of seeds of one configuration: its members saw the same characters, so the credits
+    # an ensemble of nets trained on one set of characters: its members saw the same ones, so the credits
     # of the first cover them all
     members = net.metadata.get("ensemble", {}).get("members", [])
     assert len(net.members) == len(members) + 1
