@@ -344,8 +344,9 @@ class _Network:
 
 # The seg net's cage logits are smoothed by implicit diffusion over this time (unit-sphere frame) before
 # they are mapped to the mesh (`smooth_cage_logits`). On the 15 validation humanoids, over six single
-# nets: +0.003 face accuracy on average (the same at 0.005), +0.008 to +0.014 on the stylised characters
-# and -0.011 to +0.003 on the realistic ones; the shipped ensemble 0.813 -> 0.815. docs/TRAINING.md
+# nets: +0.003 face accuracy on average (the same at 0.005); for the three plain seeds +0.008 to +0.014
+# on the stylised characters, -0.011 to +0.003 on the realistic ones; the shipped ensemble 0.813 ->
+# 0.815. docs/TRAINING.md
 # "Three seeds, one ensemble, and smoothing on the cage".
 SEG_SMOOTHING_TIME = 0.003
 
