@@ -331,6 +331,16 @@ class _Network:
     def from_checkpoint(cls, path, *, dtype=np.float64):
         """Load `path` (.npz + .json, see checkpoint.load_checkpoint), refusing any other kind."""
         arrays, metadata = load_checkpoint(path, kind=cls.kind)
+        return cls._loaded(path, arrays, metadata, dtype)
+
+    @classmethod
+    def _loaded(cls, path, arrays: dict, metadata: dict, dtype):
+        """The network of checkpoint `path`, already read as (arrays, metadata); only a seg checkpoint may
+        be an ensemble (`SegNet` overrides this)."""
+        if metadata.get("ensemble") is not None:
+            raise CheckpointError(
+                f"checkpoint {path}: only seg checkpoints can be ensembles ('ensemble' in its metadata)"
+            )
         return cls(arrays, metadata, dtype=dtype)
 
     def _check_operators(self, operators):
@@ -380,6 +390,19 @@ def smooth_cage_logits(operators: CageOperators, logits, time: float = SEG_SMOOT
     return scipy.sparse.linalg.splu(scipy.sparse.csc_matrix(system)).solve(operators.mass[:, None] * x)
 
 
+def check_ensemble_member(metadata: dict, member: dict, member_path, path) -> None:
+    """CheckpointError unless the checkpoint `member` (its metadata, read from `member_path`) can join
+    the ensemble of `metadata` (read from `path`): one architecture and input, not an ensemble itself."""
+    if member.get("ensemble") is not None:
+        raise CheckpointError(f"ensemble member {member_path} is an ensemble itself")
+    for key in ("architecture", "input"):
+        if member[key] != metadata[key]:
+            raise CheckpointError(
+                f"ensemble member {member_path}: its {key} differs from {path}'s; the members of an "
+                "ensemble share one architecture and input"
+            )
+
+
 class SegNet(_Network):
     """Segmentation: CageOperators -> (c, 8) logits over pipeline.SEGMENT_LABELS (before mapping to mesh).
 
@@ -400,19 +423,18 @@ class SegNet(_Network):
         self.members = [self.trunk]
 
     @classmethod
-    def from_checkpoint(cls, path, *, dtype=np.float64):
-        """Load `path`, and the members it names when it is an ensemble (see the class docstring)."""
-        network = super().from_checkpoint(path, dtype=dtype)
-        network.add_ensemble_members(path, dtype=dtype)
+    def _loaded(cls, path, arrays: dict, metadata: dict, dtype):
+        """The net of checkpoint `path`, with the members it names when it is an ensemble."""
+        network = cls(arrays, metadata, dtype=dtype)
+        if metadata.get("ensemble") is not None:
+            network._add_ensemble_members(path, dtype)
         return network
 
-    def add_ensemble_members(self, path, *, dtype=np.float64) -> None:
+    def _add_ensemble_members(self, path, dtype) -> None:
         """Load the members that this net's metadata["ensemble"] names, from the folder of `path`."""
         from .checkpoint import checkpoint_paths
 
-        ensemble = self.metadata.get("ensemble")
-        if ensemble is None:
-            return
+        ensemble = self.metadata["ensemble"]
         names = ensemble.get("members") if isinstance(ensemble, dict) else None
         if not isinstance(names, list) or not names or not all(isinstance(n, str) and n for n in names):
             raise CheckpointError(
@@ -426,14 +448,7 @@ class SegNet(_Network):
                     f"checkpoint {path}: ensemble member {name!r} must be a checkpoint name in its folder"
                 )
             arrays, metadata = load_checkpoint(folder / name, kind=self.kind)
-            if metadata.get("ensemble") is not None:
-                raise CheckpointError(f"ensemble member {folder / name} is an ensemble itself")
-            for key, value in (("architecture", self.architecture), ("input", self.metadata["input"])):
-                if metadata[key] != value:
-                    raise CheckpointError(
-                        f"ensemble member {folder / name}: its {key} differs from {path}'s; the members of "
-                        "an ensemble share one architecture and input"
-                    )
+            check_ensemble_member(self.metadata, metadata, folder / name, path)
             params = {key: np.asarray(value, dtype=dtype) for key, value in arrays.items()}
             self.members.append(DiffusionNet(params, metadata["architecture"]["trunk"]))
 
@@ -451,8 +466,6 @@ class SegNet(_Network):
                     "cage_vertices, ...) (see SegNet.features)"
                 )
             features = self.features(operators)
-        if len(self.members) == 1:
-            return self.trunk(operators, features)
         return sum(trunk(operators, features) for trunk in self.members) / len(self.members)
 
 
@@ -531,11 +544,4 @@ _NETWORKS = {"seg": SegNet, "skin": SkinNet, "skin_fixed": FixedSkinNet}
 def load_network(path, *, dtype=np.float64):
     """Load a checkpoint into the numpy network of its kind: SegNet, SkinNet or FixedSkinNet."""
     arrays, metadata = load_checkpoint(path)
-    network = _NETWORKS[metadata["kind"]](arrays, metadata, dtype=dtype)
-    if isinstance(network, SegNet):
-        network.add_ensemble_members(path, dtype=dtype)
-    elif metadata.get("ensemble") is not None:
-        raise CheckpointError(
-            f"checkpoint {path}: only seg checkpoints can be ensembles ('ensemble' in its metadata)"
-        )
-    return network
+    return _NETWORKS[metadata["kind"]]._loaded(path, arrays, metadata, dtype)

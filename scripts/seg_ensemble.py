@@ -34,7 +34,7 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
 
     from cagenet_engine.checkpoint import checkpoint_paths, load_checkpoint, save_checkpoint
-    from cagenet_engine.network import SegNet
+    from cagenet_engine.network import SegNet, check_ensemble_member
     from cagenet_engine.specification import CheckpointError
 
     if len(args.checkpoints) < 2:
@@ -42,13 +42,9 @@ def main(argv=None) -> dict:
     loaded = [load_checkpoint(path, kind="seg") for path in args.checkpoints]
     arrays, metadata = loaded[0]
     for path, (_, other) in zip(args.checkpoints[1:], loaded[1:], strict=True):
-        for key in ("architecture", "input"):
-            if other[key] != metadata[key]:
-                raise CheckpointError(f"{path}: its {key} differs from {args.checkpoints[0]}'s")
+        check_ensemble_member(metadata, other, path, args.checkpoints[0])  # what SegNet checks on loading
         if other["training"].get("training_sources") != metadata["training"].get("training_sources"):
             raise CheckpointError(f"{path}: trained on other characters than {args.checkpoints[0]}")
-        if other.get("ensemble") is not None:
-            raise CheckpointError(f"{path} is an ensemble itself")
 
     import seg_validation
 

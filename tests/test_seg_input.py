@@ -337,10 +337,11 @@ def _seg_checkpoints(tmp_path, count, seg_input="xyz_hks"):
     return made
 
 
-def _make_ensemble(main, members):
+def _make_ensemble(main, members, **ensemble):
+    """Rewrite checkpoint `main` with metadata "ensemble": {"members": members, **ensemble}."""
     arrays, metadata = checkpoint_io.load_checkpoint(main)
     metadata = {key: value for key, value in metadata.items() if key != "format_version"}
-    checkpoint_io.save_checkpoint(main, arrays, {**metadata, "ensemble": {"members": members}})
+    checkpoint_io.save_checkpoint(main, arrays, {**metadata, "ensemble": {"members": members, **ensemble}})
 
 
 def test_an_ensemble_checkpoint_runs_the_mean_of_its_members_logits(tmp_path, monkeypatch):
@@ -415,11 +416,22 @@ def test_bad_ensembles_are_refused_by_name(tmp_path):
 def test_the_training_table_lists_an_ensemble_and_each_of_its_nets(tmp_path):
     tables = pytest.importorskip("training.evaluation.tables")
     made = _seg_checkpoints(tmp_path, 3)
-    arrays, metadata = checkpoint_io.load_checkpoint(made[0][0])
-    metadata = {key: value for key, value in metadata.items() if key != "format_version"}
-    ensemble = {"members": ["seg_1", "seg_2"], "validation": {"accuracy": {"ensemble of 3": 0.8125}}}
-    checkpoint_io.save_checkpoint(made[0][0], arrays, {**metadata, "ensemble": ensemble})
+    _make_ensemble(made[0][0], ["seg_1", "seg_2"], validation={"accuracy": {"ensemble of 3": 0.8125}})
     table = tables.training_table(seg_checkpoint=made[0][0])
     assert "| seg: ensemble of 3 nets" in table and "accuracy 0.812 |" in table
     assert all(f"| seg, member {i} |" in table for i in range(3))
     assert "| seg, member 3 |" not in table
+
+
+def test_only_seg_checkpoints_can_be_ensembles(tmp_path):
+    torch = pytest.importorskip("torch")
+    model = pytest.importorskip("training.model")
+    from cagenet_engine.network import SkinNet, load_network
+
+    torch.manual_seed(0)
+    path = tmp_path / "skin"
+    model.export_checkpoint(model.SkinNet(k=K).float(), path, {"training": {"smoke": True}})
+    _make_ensemble(path, ["skin"])
+    for load in (SkinNet.from_checkpoint, load_network):  # both ways in refuse it
+        with pytest.raises(CheckpointError, match="only seg checkpoints can be ensembles"):
+            load(path)
