@@ -409,8 +409,9 @@ class SegNet(_Network):
     `seg_input` ("hks" or "xyz_hks") is read from the checkpoint's metadata["input"]["vertex_features"].
 
     An ensemble: a checkpoint whose metadata has "ensemble": {"members": ["NAME", ...], ...} names further
-    seg checkpoints beside it (same folder, same architecture and input), trained on the same characters
-    at other seeds or with other augmentations.
+    seg checkpoints beside it (same folder, same architecture and input), trained on this checkpoint's
+    training characters or a subset of them (other seeds, other augmentations), so that its credits
+    cover them all.
     `from_checkpoint` loads them too, and the logits are the mean of all the nets' logits (`members`
     holds the trunks, this checkpoint's first).
     """

@@ -9,9 +9,10 @@ beside it, each a whole checkpoint with its own training metadata. OUT's metadat
 "ensemble": {"members": [...], "validation": ...}: the members' names (what `SegNet.from_checkpoint`
 loads), and the validation face accuracy of every net alone and of the ensemble, measured here on the
 split's validation humanoids by `scripts/seg_validation.py --ensemble` (raw logits: the measure the
-training runs select their best epoch by). The nets must share architecture, input and training
-characters (other seeds, other augmentations of the same data), so that the licences and credits of OUT
-cover them all.
+training runs select their best epoch by). The nets must share architecture and input, and the first
+must have been trained on every character the others were trained on (other seeds and augmentations of
+the same data, or nets trained on a subset of it), so that the licences and credits of OUT cover them
+all.
 """
 
 from __future__ import annotations
@@ -24,6 +25,21 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+def check_training_characters(metadata: dict, member: dict, member_path, path) -> None:
+    """CheckpointError unless every training character of `member` is one of `metadata`'s (the first
+    net's), so that the first net's licences and credits cover the whole ensemble."""
+    from cagenet_engine.specification import CheckpointError
+
+    first = set(metadata["training"]["data"]["train_characters"])
+    extra = sorted(set(member["training"]["data"]["train_characters"]) - first)
+    if extra:
+        raise CheckpointError(
+            f"{member_path}: trained on {len(extra)} characters that {path} was not trained on (first "
+            f"{extra[0]}); put the net trained on the most characters first, and give only nets whose "
+            "training characters are among its own"
+        )
 
 
 def main(argv=None) -> dict:
@@ -43,8 +59,7 @@ def main(argv=None) -> dict:
     arrays, metadata = loaded[0]
     for path, (_, other) in zip(args.checkpoints[1:], loaded[1:], strict=True):
         check_ensemble_member(metadata, other, path, args.checkpoints[0])  # what SegNet checks on loading
-        if other["training"].get("training_sources") != metadata["training"].get("training_sources"):
-            raise CheckpointError(f"{path}: trained on other characters than {args.checkpoints[0]}")
+        check_training_characters(metadata, other, path, args.checkpoints[0])
 
     import seg_validation
 

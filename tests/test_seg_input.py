@@ -261,15 +261,19 @@ def test_the_shipped_seg_net_reads_positions_and_credits_its_data():
     assert net.seg_input == "xyz_hks"
     licences = net.metadata["training"]["licences"]
     assert licences["0ad"]["licence"] == "CC-BY-SA-3.0" and licences["0ad"]["characters"] > 0
-    # an ensemble of nets trained on one set of characters: its members saw the same ones, so the credits
-    # of the first cover them all
+    # an ensemble: every member saw only characters the first net saw, so the first's credits cover them
     members = net.metadata.get("ensemble", {}).get("members", [])
     assert len(net.members) == len(members) + 1
     folder = pipeline.DEFAULT_SEG_CHECKPOINT.parent
+    first = set(net.metadata["training"]["data"]["train_characters"])
     for member in members:
         _, metadata = checkpoint_io.load_checkpoint(folder / member, kind="seg")
-        assert metadata["training"]["training_sources"] == net.metadata["training"]["training_sources"]
-        assert metadata["training"]["licences"] == licences
+        assert set(metadata["training"]["data"]["train_characters"]) <= first
+        for source, count in metadata["training"]["training_sources"].items():
+            assert count <= net.metadata["training"]["training_sources"][source]
+        for source, credit in metadata["training"]["licences"].items():
+            assert credit["licence"] == licences[source]["licence"]
+            assert credit["characters"] <= licences[source]["characters"]
 
 
 def test_smoothing_the_cage_logits_keeps_constants_tends_to_the_mean_and_checks_its_time():
@@ -435,3 +439,20 @@ def test_only_seg_checkpoints_can_be_ensembles(tmp_path):
     for load in (SkinNet.from_checkpoint, load_network):  # both ways in refuse it
         with pytest.raises(CheckpointError, match="only seg checkpoints can be ensembles"):
             load(path)
+
+
+def test_an_ensemble_member_may_have_seen_only_characters_the_first_net_saw():
+    import importlib
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "scripts"))
+    seg_ensemble = importlib.import_module("seg_ensemble")
+
+    def trained_on(*names):
+        return {"training": {"data": {"train_characters": list(names)}}}
+
+    first = trained_on("a", "b", "c")
+    seg_ensemble.check_training_characters(first, trained_on("a", "c"), "member", "first")
+    seg_ensemble.check_training_characters(first, trained_on("c", "b", "a"), "member", "first")
+    with pytest.raises(CheckpointError, match="trained on 1 characters that first was not trained on .first d"):
+        seg_ensemble.check_training_characters(first, trained_on("a", "d"), "member", "first")
