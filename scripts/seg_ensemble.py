@@ -51,7 +51,6 @@ def main(argv=None) -> dict:
 
     from cagenet_engine.checkpoint import checkpoint_paths, load_checkpoint, save_checkpoint
     from cagenet_engine.network import SegNet, check_ensemble_member
-    from cagenet_engine.specification import CheckpointError
 
     if len(args.checkpoints) < 2:
         parser.error("an ensemble needs two checkpoints or more")

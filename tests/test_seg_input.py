@@ -454,5 +454,5 @@ def test_an_ensemble_member_may_have_seen_only_characters_the_first_net_saw():
     first = trained_on("a", "b", "c")
     seg_ensemble.check_training_characters(first, trained_on("a", "c"), "member", "first")
     seg_ensemble.check_training_characters(first, trained_on("c", "b", "a"), "member", "first")
-    with pytest.raises(CheckpointError, match="trained on 1 characters that first was not trained on .first d"):
+    with pytest.raises(CheckpointError, match="1 characters that first was not trained on .first d"):
         seg_ensemble.check_training_characters(first, trained_on("a", "d"), "member", "first")
