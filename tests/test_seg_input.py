@@ -441,11 +441,10 @@ def test_only_seg_checkpoints_can_be_ensembles(tmp_path):
             load(path)
 
 
-def test_an_ensemble_member_may_have_seen_only_characters_the_first_net_saw():
+def test_an_ensemble_member_may_have_seen_only_characters_the_first_net_saw(monkeypatch):
     import importlib
-    import sys
 
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "scripts"))
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "scripts"))
     seg_ensemble = importlib.import_module("seg_ensemble")
 
     def trained_on(*names):
