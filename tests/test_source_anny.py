@@ -328,3 +328,46 @@ def test_fetch_links_the_assets_and_installs_anny_only_when_missing(tmp_path, mo
     assert all("--constraint" in c for c in commands) and "warp-lang" not in " ".join(commands[1])
     pins = (root / "constraints.txt").read_text().split()
     assert [p.split("==")[0] for p in pins] == ["torch", "numpy"]
+
+
+def test_phenotype_ages_come_from_the_range_asked_for():
+    rng = np.random.default_rng(3)
+    adult = [source.sample_phenotype(rng)["age"] for _ in range(200)]
+    assert min(adult) >= source.ADULT_AGES[0] and max(adult) <= source.ADULT_AGES[1]
+    young = [source.sample_phenotype(rng, (0.0, 0.25))["age"] for _ in range(200)]
+    assert min(young) >= 0.0 and max(young) <= 0.25 and np.ptp(young) > 0.2
+    for bad in ((0.5, 0.2), (-0.1, 0.3), (0.2, 1.5)):
+        with pytest.raises(ValueError, match="ages"):
+            source.sample_phenotype(rng, bad)
+
+
+def test_young_bodies_are_a_source_of_their_own_on_the_adults_rigs():
+    from training.data.sources import anny_young
+
+    bodies = source.body_list(0, rigs=anny_young.RIGS)
+    assert len(bodies) == sum(anny_young.RIGS.values()) == 96
+    assert {rig for rig, _ in source.body_list(0, limit=4, rigs=anny_young.RIGS)} == set(source.RIGS)
+    band = anny_young.BAND
+    assert (band.source, band.folder, band.ages) == ("anny_young", "anny_young", anny_young.AGES)
+    assert band.stream != source.Band().stream  # its draws differ from the adult body of the same number
+    assert band.tag and not source.Band().tag  # and so do its file names, which name characters in training
+    assert source.Band().rigs == source.RIGS and source.Band().ages == source.ADULT_AGES
+
+
+@needs_anny
+@pytest.mark.skipif(not (ASSETS / "base" / "clothes").is_dir(), reason="MakeHuman assets are missing")
+def test_a_young_body_has_a_larger_head_for_its_height(game_engine):
+    from cagenet_engine import SEGMENT_LABELS
+    from training.data.seglabels import character_labels
+
+    assets = source.load_assets(ASSETS)
+    shares = {}
+    for ages in ((0.0, 0.0), (0.8, 0.8)):
+        character = source.make_character(game_engine, assets, np.random.default_rng(5), ages=ages, frames=1)
+        assert character.meta["phenotype"]["age"] == ages[0]
+        labels = character_labels(character)
+        assert labels.humanoid
+        z = character.vertices[:, 2]
+        head = z[labels.vertex_labels == SEGMENT_LABELS.index("head")]
+        shares[ages[0]] = np.ptp(head) / np.ptp(z)
+    assert shares[0.0] > 1.4 * shares[0.8]  # a toddler's head is about a quarter of its height

@@ -30,7 +30,7 @@ from pathlib import Path
 from training.data.build import DATA_ENV, INDEX_NAME, build_cache, default_data_dir, load_index
 
 # module name under training.data.sources, in build order (cheapest first)
-SOURCE_MODULES = ("minetest", "supertuxkart", "zero_ad", "anny")
+SOURCE_MODULES = ("minetest", "supertuxkart", "zero_ad", "anny", "anny_young")
 
 
 def merge_entries(cache_dir, entries):
@@ -89,7 +89,9 @@ def main(argv=None):
     parser.add_argument("--downloads", default="out/sources", help="where fetched packages are kept")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--limit", type=int, help="build at most this many characters per source")
-    parser.add_argument("--only", help="comma-separated sources to build: shared, minetest, stk, 0ad, anny")
+    parser.add_argument(
+        "--only", help="comma-separated sources to build: shared, minetest, stk, 0ad, anny, anny_young"
+    )
     parser.add_argument("--split", help="write the split to this path afterwards (training/split.json)")
     args = parser.parse_args(argv)
     only = [name.strip() for name in args.only.split(",")] if args.only else None

@@ -78,6 +78,7 @@ DEFAULT_ASSETS = Path(os.environ.get("CAGENET_MAKEHUMAN_ASSETS", "/work/shared/d
 
 # rig -> number of bodies; weighted towards the small rigs
 RIGS = {"game_engine": 220, "mixamo": 220, "cmu_mb": 220, "makehuman": 140}
+ADULT_AGES = (0.3, 1.0)  # anny's age: 0 baby, 1/3 child, 2/3 young adult, 1 old
 FRAMES = 8
 # mesh variation: share of bodies whose large parts (>= VARY_MIN_FACES triangles) are decimated or
 # remeshed, and the levels one is drawn from per part
@@ -600,11 +601,15 @@ class RigModel:
         return output["vertices"].detach().cpu().numpy().astype(np.float64)
 
 
-def sample_phenotype(rng):
+def sample_phenotype(rng, ages=ADULT_AGES):
     """Random anny phenotype (its default set): gender, age (0 baby, 1/3 child, 2/3 young adult, 1 old;
-    drawn in [0.3, 1]), muscle, weight, height, proportions (uniform in [0, 1])."""
+    drawn uniformly in `ages`, [0.3, 1] by default), muscle, weight, height, proportions (uniform in
+    [0, 1])."""
+    low, high = (float(a) for a in ages)
+    if not 0.0 <= low <= high <= 1.0:
+        raise ValueError(f"ages must be a range within [0, 1], got {ages}")
     return {
-        "gender": float(rng.random()), "age": float(rng.uniform(0.3, 1.0)),
+        "gender": float(rng.random()), "age": float(rng.uniform(low, high)),
         "muscle": float(rng.random()), "weight": float(rng.random()), "height": float(rng.random()),
         "proportions": float(rng.random()),
     }
@@ -731,10 +736,11 @@ def vary_parts(vertices, faces, part_ids, part_names, weights, reference, varian
             weights / weights.sum(axis=1, keepdims=True), levels)
 
 
-def make_character(rig_model, assets, rng, *, frames=FRAMES, identifier=""):
-    """One random dressed, posed body of `rig_model` -> `Character` (unit box; see module docstring)."""
+def make_character(rig_model, assets, rng, *, frames=FRAMES, identifier="", ages=ADULT_AGES):
+    """One random dressed, posed body of `rig_model` -> `Character` (unit box; see module docstring);
+    `ages`: the range its anny age is drawn from (`sample_phenotype`)."""
     started = time.perf_counter()
-    phenotype = sample_phenotype(rng)
+    phenotype = sample_phenotype(rng, ages)
     local_changes = sample_local_changes(rig_model.local_change_labels, rng)
     outfit = choose_assets(assets, rng)
     limits = pose_limits(rig_model.bone_names, rig_model.parents)
@@ -854,28 +860,47 @@ def fetch(downloads, log=print):
     return root
 
 
-def body_list(seed, limit=None):
-    """[(rig, number)] of the bodies to build, rig by rig in `RIGS` order, cut at `limit` bodies taken
-    round-robin over the rigs (so a smoke run sees every rig)."""
+def body_list(seed, limit=None, rigs=None):
+    """[(rig, number)] of the bodies to build, rig by rig in `rigs` order (default `RIGS`: {rig: count}),
+    cut at `limit` bodies taken round-robin over the rigs (so a smoke run sees every rig)."""
+    rigs = RIGS if rigs is None else rigs
     interleaved = []
-    for number in range(max(RIGS.values())):
-        interleaved.extend((rig, number) for rig, count in RIGS.items() if number < count)
+    for number in range(max(rigs.values())):
+        interleaved.extend((rig, number) for rig, count in rigs.items() if number < count)
     chosen = set(interleaved[:limit] if limit is not None else interleaved)
-    return [(rig, number) for rig in RIGS for number in range(RIGS[rig]) if (rig, number) in chosen]
+    return [(rig, number) for rig in rigs for number in range(rigs[rig]) if (rig, number) in chosen]
 
 
-def build(root, cache_dir, *, seed=0, limit=None, log=print):
-    """Build the bodies of `body_list(seed, limit)` into cache_dir/anny/<rig>/; index entries sorted by id
-    (see `training.data.sources`). Resumable: an existing cache file is read back, not rebuilt."""
+@dataclasses.dataclass(frozen=True)
+class Band:
+    """Which bodies a build makes: their source name (ids `<source>/<rig>/<number>`, files under
+    `<folder>/<rig>/<number><tag>-s<seed>-v<version>.npz`: the tag keeps the file names, which name the
+    characters in training, apart from the adults'), how many per rig, and the range of anny ages. The
+    family stays `anny/<rig>` for every band (one rig), and `stream` keeps each band's random draws
+    apart from the others'."""
+
+    source: str = SOURCE
+    folder: str = SOURCE_FOLDER
+    rigs: dict = dataclasses.field(default_factory=lambda: dict(RIGS))
+    ages: tuple = ADULT_AGES
+    stream: tuple = ()
+    tag: str = ""
+
+
+def build(root, cache_dir, *, seed=0, limit=None, log=print, band=None):
+    """Build the bodies of `body_list(seed, limit)` into cache_dir/anny/<rig>/ (or the `band`'s folder
+    and rigs: `Band`); index entries sorted by id (see `training.data.sources`). Resumable: an existing
+    cache file is read back, not rebuilt."""
+    band = Band() if band is None else band
     root, cache_dir = Path(root), Path(cache_dir)
     assets = load_assets(root / "makehuman_assets")
     entries = []
-    bodies = body_list(seed, limit)
+    bodies = body_list(seed, limit, band.rigs)
     rig_model, variants = None, MeshVariants()
     for position, (rig, number) in enumerate(bodies, 1):
-        identifier = f"{SOURCE}/{rig}/{number:04d}"
-        cache_file = f"{SOURCE_FOLDER}/{rig}/{number:04d}-s{seed}-v{BUILDER_VERSION}.npz"
-        entry = {"id": identifier, "source": SOURCE, "licence": LICENCE, "generated": GENERATED,
+        identifier = f"{band.source}/{rig}/{number:04d}"
+        cache_file = f"{band.folder}/{rig}/{number:04d}{band.tag}-s{seed}-v{BUILDER_VERSION}.npz"
+        entry = {"id": identifier, "source": band.source, "licence": LICENCE, "generated": GENERATED,
                  "family": f"{SOURCE}/{rig}"}
         started = time.perf_counter()
         try:
@@ -888,8 +913,8 @@ def build(root, cache_dir, *, seed=0, limit=None, log=print):
                     model_started = time.perf_counter()
                     rig_model = RigModel(rig, root / "anny_cache", variants)
                     log(f"anny: rig {rig} ready in {time.perf_counter() - model_started:.1f} s")
-                rng = np.random.default_rng([seed, list(RIGS).index(rig), number])
-                character = make_character(rig_model, assets, rng, identifier=identifier)
+                rng = np.random.default_rng([seed, list(RIGS).index(rig), number, *band.stream])
+                character = make_character(rig_model, assets, rng, identifier=identifier, ages=band.ages)
                 save_character(character, cache_dir / cache_file)
                 state = "built"
         except (ValueError, RuntimeError) as error:

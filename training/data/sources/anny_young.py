@@ -1,0 +1,73 @@
+"""Young dressed bodies from the PyPI package `anny` (toddlers to children), as training characters.
+
+    python -m training.data.sources.anny_young --cache out/characters --limit 4
+
+The same generator as `training.data.sources.anny` (bodies, rigs, outfits, poses, mesh variation),
+with the age drawn from `AGES` (anny's 0 is a baby, 1/3 a child) instead of the adult range. Why a
+source of its own: the segmentation network meets stylised characters (big heads, short limbs, stout
+bodies: the game characters users bring) far worse than realistic ones (docs/TRAINING.md), and a
+young body has those proportions with real anatomy and the rig's own weights, where
+`training.data.augment.stylise_character` only scales a body's parts. As a source of its own it has its
+own per-source cap and weight in training (`--limit-per-source`, `--source-weights anny_young=...`),
+so what it adds is measured apart from the adult bodies.
+
+Ids `anny_young/<rig>/<number>`, files `anny_young/<rig>/<number>-young-...` (their names name the
+characters in training, so they differ from the adults'), family `anny/<rig>` (the same rig as the
+adult bodies; generated characters only ever train), random draws apart from the adults' (`STREAM`).
+"""
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from training.data.sources import anny
+
+SOURCE = "anny_young"
+SOURCE_FOLDER = "anny_young"
+LICENCE = anny.LICENCE
+GENERATED = anny.GENERATED
+ATTRIBUTION = anny.ATTRIBUTION
+AGES = (0.0, 0.25)
+RIGS = {rig: 24 for rig in anny.RIGS}
+STREAM = (1,)
+BAND = anny.Band(source=SOURCE, folder=SOURCE_FOLDER, rigs=RIGS, ages=AGES, stream=STREAM, tag="-young")
+
+
+def fetch(downloads, log=print):
+    """`anny.fetch`: the same package, assets and model cache (downloads/anny)."""
+    return anny.fetch(downloads, log)
+
+
+def build(root, cache_dir, *, seed=0, limit=None, log=print):
+    """`anny.build` with this source's `BAND` (see `training.data.sources`)."""
+    return anny.build(root, cache_dir, seed=seed, limit=limit, log=log, band=BAND)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--cache", required=True, help="character cache (bodies go to <cache>/anny_young/)")
+    parser.add_argument("--downloads", default="out/sources", help="fetch prepares <downloads>/anny/ here")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--limit", type=int, help="build at most this many bodies (smoke run)")
+    parser.add_argument("--entries", help="write the index entries to this JSON file")
+    parser.add_argument("--picture", help="render the first built bodies (at most 4) to this PNG")
+    args = parser.parse_args(argv)
+    say = lambda message: print(message, flush=True)  # noqa: E731
+    started = time.perf_counter()
+    entries = build(fetch(args.downloads, log=say), args.cache, seed=args.seed, limit=args.limit, log=say)
+    if args.entries:
+        Path(args.entries).write_text(json.dumps(entries, indent=1))
+    if args.picture:
+        built = [e for e in entries if e["status"] == "ok"][:4]
+        anny.render_characters([anny.load_character(Path(args.cache) / e["cache_file"]) for e in built],
+                               args.picture)
+    n_ok = sum(entry["status"] == "ok" for entry in entries)
+    say(f"{SOURCE}: {n_ok} of {len(entries)} bodies in {args.cache}/{SOURCE_FOLDER} "
+        f"({time.perf_counter() - started:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
