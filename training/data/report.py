@@ -21,7 +21,10 @@ from training.data.split import data_folder, load_split
 
 # sources built by training.data.sources whose characters are summarised per source, not listed one by one
 # (their own pages under docs/dataset/ describe them); the shared folder's files (.b3d included) are listed.
-SOURCE_PAGES = {"anny": "dataset/anny.md", "0ad": "dataset/zero_ad.md", "stk": "dataset/supertuxkart.md"}
+SOURCE_PAGES = {
+    "anny": "dataset/anny.md", "anny_young": "dataset/anny.md", "0ad": "dataset/zero_ad.md",
+    "stk": "dataset/supertuxkart.md",
+}
 
 # one colour per label of SEGMENT_LABELS (head, torso, upper arm, lower arm, hand, upper leg, lower leg, foot)
 LABEL_COLOURS = ("#e6194b", "#3cb44b", "#4363d8", "#f58231", "#911eb4", "#42d4f4", "#f032e6", "#808000")
