@@ -71,3 +71,32 @@ def test_new_families_are_capped_per_training_source_not_per_folder(tmp_path):
     split = make_split(tmp_path, seed=1, previous={"train": [], "validation": [], "test": []})
     assert 1 <= len(split["validation"]) <= NEW_VALIDATION_CAP + 1
     assert not split["test"]
+
+
+def test_opt_in_sources_are_built_only_when_named(tmp_path, monkeypatch):
+    import importlib
+    import types
+
+    from training.data import build_all as module
+
+    built = []
+
+    def fake(name):
+        short = name.rsplit(".", 1)[-1]
+        source = {"zero_ad": "0ad", "supertuxkart": "stk"}.get(short, short)
+
+        def build(root, cache_dir, *, seed, limit, log):
+            built.append(source)
+            return [{"id": f"{source}/x", "status": "ok", "source": source}]
+
+        return types.SimpleNamespace(SOURCE=source, fetch=lambda downloads, log: tmp_path, build=build)
+
+    monkeypatch.setattr(importlib, "import_module", fake)
+    missing = tmp_path / "no_shared_folder"
+    for only, expected in ((None, ["stk", "0ad", "anny"]), (["anny_young"], ["anny_young"]),
+                           (["anny", "anny_young"], ["anny", "anny_young"])):
+        built.clear()
+        module.build_all(tmp_path / "cache", data_dir=missing, downloads=tmp_path / "dl", only=only,
+                         log=lambda message: None)
+        assert built == expected, only
+    assert module.OPT_IN == ("anny_young",) and set(module.OPT_IN) <= set(module.SOURCE_MODULES)

@@ -10,7 +10,9 @@ One command for the whole data set, from a fresh clone (after `bash scripts/setu
    file), and the Minetest .b3d files through the project's own reader;
 2. every source in `training.data.sources`: generated dressed humans from the PyPI package `anny`,
    0 A.D. units and SuperTuxKart characters from their Debian packages (`apt-get download` into
-   `--downloads`, default out/sources).
+   `--downloads`, default out/sources). `OPT_IN` sources (`anny_young`: young anny bodies, measured not
+   to help the segmentation net, docs/TRAINING.md) are built only when `--only` names them, so the
+   default cache, and the split drawn from it, stay the ones the shipped checkpoints were trained on.
 
 Everything is resumable: a character whose cache file exists is not rebuilt, and a download that is on
 disk is not fetched again, so an interrupted run continues where it stopped. The same `--seed` gives the
@@ -31,6 +33,7 @@ from training.data.build import DATA_ENV, INDEX_NAME, build_cache, default_data_
 
 # module name under training.data.sources, in build order (cheapest first)
 SOURCE_MODULES = ("minetest", "supertuxkart", "zero_ad", "anny", "anny_young")
+OPT_IN = ("anny_young",)  # built only when --only names them (module docstring)
 
 
 def merge_entries(cache_dir, entries):
@@ -63,7 +66,8 @@ def build_all(cache_dir, *, data_dir=None, downloads="out/sources", seed=0, limi
             log(f"shared folder {data_dir} is missing: skipped (pass --data or set CAGENET_DATA)")
     for module_name in SOURCE_MODULES:
         source = importlib.import_module(f"training.data.sources.{module_name}")
-        if wanted is not None and source.SOURCE not in wanted and module_name not in wanted:
+        named = wanted is not None and (source.SOURCE in wanted or module_name in wanted)
+        if not named and (wanted is not None or module_name in OPT_IN):
             continue
         if module_name == "minetest" and not data_dir.is_dir():
             continue  # its files are in the shared folder, reported missing above

@@ -9,7 +9,8 @@ bodies: the game characters users bring) far worse than realistic ones (docs/TRA
 young body has those proportions with real anatomy and the rig's own weights, where
 `training.data.augment.stylise_character` only scales a body's parts. As a source of its own it has its
 own per-source cap and weight in training (`--limit-per-source`, `--source-weights anny_young=...`),
-so what it adds is measured apart from the adult bodies.
+so what it adds is measured apart from the adult bodies. Measured: it did not help (docs/TRAINING.md,
+"Young bodies"), so `training.data.build_all` builds it only when `--only` names it (`OPT_IN`).
 
 Ids `anny_young/<rig>/<number>`, files `anny_young/<rig>/<number>-young-...` (their names name the
 characters in training, so they differ from the adults'), family `anny/<rig>` (the same rig as the
