@@ -984,11 +984,13 @@ def render_characters(characters, path, *, frame=0, posed=True, edges=False, hei
     palette.save(path, optimize=True)
 
 
-def main(argv=None):
+def main(argv=None, band=None, description=__doc__):
+    """The command line of this module, and of `anny_young` with its `band` (`Band`) and docstring."""
+    band = Band() if band is None else band
     parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        description=description, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--cache", required=True, help="character cache folder (bodies go to <cache>/anny/)")
+    parser.add_argument("--cache", required=True, help=f"character cache (bodies: <cache>/{band.folder}/)")
     parser.add_argument("--downloads", default="out/sources", help="fetch prepares <downloads>/anny/ here")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--limit", type=int, help="build at most this many bodies (smoke run)")
@@ -998,14 +1000,14 @@ def main(argv=None):
     say = lambda message: print(message, flush=True)  # noqa: E731
     started = time.perf_counter()
     root = fetch(args.downloads, log=say)
-    entries = build(root, args.cache, seed=args.seed, limit=args.limit, log=say)
+    entries = build(root, args.cache, seed=args.seed, limit=args.limit, log=say, band=band)
     if args.entries:
         Path(args.entries).write_text(json.dumps(entries, indent=1))
     if args.picture:
         shown = [load_character(Path(args.cache) / e["cache_file"]) for e in entries if e["status"] == "ok"]
         render_characters(shown[:4], args.picture)
     n_ok = sum(entry["status"] == "ok" for entry in entries)
-    say(f"anny: {n_ok} of {len(entries)} bodies in {args.cache}/{SOURCE_FOLDER} "
+    say(f"{band.source}: {n_ok} of {len(entries)} bodies in {args.cache}/{band.folder} "
         f"({time.perf_counter() - started:.0f} s)")
 
 

@@ -17,11 +17,6 @@ characters in training, so they differ from the adults'), family `anny/<rig>` (t
 adult bodies; generated characters only ever train), random draws apart from the adults' (`STREAM`).
 """
 
-import argparse
-import json
-import time
-from pathlib import Path
-
 from training.data.sources import anny
 
 SOURCE = "anny_young"
@@ -46,28 +41,8 @@ def build(root, cache_dir, *, seed=0, limit=None, log=print):
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--cache", required=True, help="character cache (bodies go to <cache>/anny_young/)")
-    parser.add_argument("--downloads", default="out/sources", help="fetch prepares <downloads>/anny/ here")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--limit", type=int, help="build at most this many bodies (smoke run)")
-    parser.add_argument("--entries", help="write the index entries to this JSON file")
-    parser.add_argument("--picture", help="render the first built bodies (at most 4) to this PNG")
-    args = parser.parse_args(argv)
-    say = lambda message: print(message, flush=True)  # noqa: E731
-    started = time.perf_counter()
-    entries = build(fetch(args.downloads, log=say), args.cache, seed=args.seed, limit=args.limit, log=say)
-    if args.entries:
-        Path(args.entries).write_text(json.dumps(entries, indent=1))
-    if args.picture:
-        built = [e for e in entries if e["status"] == "ok"][:4]
-        anny.render_characters([anny.load_character(Path(args.cache) / e["cache_file"]) for e in built],
-                               args.picture)
-    n_ok = sum(entry["status"] == "ok" for entry in entries)
-    say(f"{SOURCE}: {n_ok} of {len(entries)} bodies in {args.cache}/{SOURCE_FOLDER} "
-        f"({time.perf_counter() - started:.0f} s)")
+    """`anny.main` with this source's `BAND`."""
+    anny.main(argv, band=BAND, description=__doc__)
 
 
 if __name__ == "__main__":
