@@ -166,3 +166,39 @@ def test_stylised_proportions_shorten_the_leg_and_grow_the_head_with_the_skeleto
     np.testing.assert_allclose(still, character.vertices, atol=1e-12)
     with pytest.raises(ValueError, match="bone_labels must have shape"):
         stylise_character(character, labels[:1], np.random.default_rng(4))
+
+
+def test_bulk_stylisation_reshapes_the_torso_and_carries_what_hangs_from_it_at_its_own_size():
+    from cagenet_engine.specification import SEGMENT_LABELS
+    from training.data import augment
+
+    character = two_bone_character()
+    # the lower bone as the torso (axis +z from z=-0.5), the upper as a hand hanging from it at z=0
+    labels = np.array([SEGMENT_LABELS.index("torso"), SEGMENT_LABELS.index("hand")])
+    plain = stylise_character(character, labels, np.random.default_rng(4))
+    vertices, heads, tails, drawn = stylise_character(character, labels, np.random.default_rng(4), bulk=True)
+    # the first three draws are those without bulk, then torso width, torso length, hand, foot
+    assert drawn[:3] == plain[3] and len(drawn) == 7
+    width, length, hand, foot = drawn[3:]
+    limits_of = (augment.STYLISED_TORSO_WIDTH, augment.STYLISED_TORSO_LENGTH, augment.STYLISED_HAND_SCALE,
+                 augment.STYLISED_FOOT_SCALE)
+    for value, limits in zip(drawn[3:], limits_of, strict=True):
+        assert limits[0] <= value <= limits[1]
+    # the torso bone stretches along its axis about its head
+    np.testing.assert_allclose(heads[0], character.heads[0])
+    np.testing.assert_allclose(tails[0], [0.0, 0.0, -0.5 + 0.5 * length], atol=1e-12)
+    # a vertex on the torso alone is widened across the axis and stretched along it
+    on_lower = np.flatnonzero(character.weights[:, 0] == 1.0)[0]
+    expected = character.vertices[on_lower] * [width, width, 1.0]
+    expected[2] = -0.5 + length * (character.vertices[on_lower, 2] + 0.5)
+    np.testing.assert_allclose(vertices[on_lower], expected, atol=1e-12)
+    # the hand rides on its joint, scaled by its own factor only, not by the torso's width
+    np.testing.assert_allclose(heads[1], [0.0, 0.0, -0.5 + 0.5 * length], atol=1e-12)
+    np.testing.assert_allclose(tails[1] - heads[1], [0.0, 0.0, hand * 0.5], atol=1e-12)
+    hat = character.part_ids == 1
+    assert np.ptp(vertices[hat, 0]) == pytest.approx(hand * np.ptp(character.vertices[hat, 0]))
+    # without a stylised copy to reshape, the option is refused
+    from training import config
+
+    with pytest.raises(ValueError, match="--stylised-variants"):
+        config.parse(["seg", "--stylise-bulk"])

@@ -296,6 +296,7 @@ def test_config_fills_presets_derived_paths_and_keeps_explicit_values(tmp_path):
         "seg_input",
         "xyz_scale_jitter",
         "stylised_variants",
+        "stylise_bulk",
     }
     assert skin.weight_decay == 0.0 and "weight_decay" not in skin.as_dict()  # skinning: plain Adam
     with pytest.raises(ValueError, match="--ship with --no-cage"):

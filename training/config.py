@@ -433,6 +433,8 @@ class SegConfig(TrainConfig):
         "xyz_aligned_hks" (`network.aligned_positions`, then HKS).
     stylised_variants : int
         Rest-pose copies per training humanoid with stylised proportions (`augment.stylise_character`).
+    stylise_bulk : bool
+        The stylised copies also get a reshaped torso and scaled hands and feet (`bulk=True`).
     xyz_scale_jitter : float
         With "xyz_hks", each step rotates the upright positions about +Z by a uniform random angle and
         scales them by a uniform factor in [1 - jitter, 1 + jitter] (0: rotation only); with
@@ -473,12 +475,17 @@ class SegConfig(TrainConfig):
     seg_input: str = "hks"
     xyz_scale_jitter: float = 0.1
     stylised_variants: int = 0
+    stylise_bulk: bool = False
 
     def __post_init__(self):
         super().__post_init__()
         self.train_eps = tuple(self.train_eps)
         if self.stylised_variants < 0:
             raise ValueError(f"--stylised-variants must be >= 0, got {self.stylised_variants}")
+        if self.stylise_bulk and not self.stylised_variants:
+            raise ValueError(
+                "--stylise-bulk reshapes the stylised copies: pass --stylised-variants 1 or more"
+            )
         if self.seg_input not in SEG_INPUTS:
             raise ValueError(f"--seg-input must be one of {', '.join(SEG_INPUTS)}, got {self.seg_input!r}")
         if not 0.0 <= self.xyz_scale_jitter < 1.0:
@@ -513,6 +520,12 @@ class SegConfig(TrainConfig):
             type=int,
             help="rest-pose copies per training humanoid with stylised proportions (a bigger head, shorter "
             "arms and legs: training.data.augment.stylise_character), wild-augmented (default 0)",
+        )
+        parser.add_argument(
+            "--stylise-bulk",
+            action="store_true",
+            help="the stylised copies also get a wider, longer or shorter torso and bigger or smaller hands "
+            "and feet (stylise_character's bulk=True; not what the shipped nets trained on)",
         )
         parser.add_argument(
             "--label-smoothing",

@@ -77,6 +77,7 @@ NEUTRAL_OPTION_VALUES = {
     "xyz_scale_jitter": 0.1,  # the default; it acts only with seg_input xyz_hks, which such states lack
     "init_from": None,
     "stylised_variants": 0,
+    "stylise_bulk": False,
 }
 
 

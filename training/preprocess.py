@@ -70,6 +70,10 @@ class PreprocessOptions:
         bigger head, shorter arms and legs), wild-augmented, after the posed ones (0: none). Not in the
         cache key as an option: the other samples do not depend on it, and each stylised sample's tag
         holds the factors it was drawn with.
+    stylise_bulk : bool
+        Stylised copies also get a wider, longer or shorter torso and bigger or smaller hands and feet
+        (`augment.stylise_character(..., bulk=True)`). Not in the cache key, for the same reason: the tag
+        of a bulk copy holds its seven factors.
     bone_distance_resolution : int
         Voxels along the cage's longest side for `volumetric_bone_distance`.
     seed : int
@@ -92,6 +96,7 @@ class PreprocessOptions:
     max_rows: int = 4096
     posed_variants: int = 2
     stylised_variants: int = 0
+    stylise_bulk: bool = False
     bone_distance_resolution: int = 64
     seed: int = 0
     surface: str = "cage"
@@ -210,7 +215,9 @@ def make_variants(
     if options.stylised_variants and bone_labels is None:
         raise ValueError("stylised variants need the character's humanoid bone labels")
     for index in range(options.stylised_variants):
-        vertices, heads, tails, factors = augment.stylise_character(character, bone_labels, rng)
+        vertices, heads, tails, factors = augment.stylise_character(
+            character, bone_labels, rng, bulk=options.stylise_bulk
+        )
         stylised = augment.WildMesh.from_arrays(vertices, character.faces, character.part_ids)
         tag = f"stylised{index}(" + ",".join(f"{f:.3f}" for f in factors) + f")+wild{index}"
         variants.append(MeshVariant(tag, augment.random_wild(stylised, rng), heads, tails, -1))
@@ -466,12 +473,14 @@ def _key_options(options: PreprocessOptions) -> dict:
     """The options as they enter a sample's cache key (`surface` only when it is not the default, so
     the keys of cage samples stay those of the caches built before the option existed; `heat_prior`
     never, as it adds a file beside the sample and changes nothing in it; `stylised_variants` never, as
-    a stylised sample's tag holds what it was made with and the other samples do not depend on it)."""
+    a stylised sample's tag holds what it was made with and the other samples do not depend on it; nor
+    `stylise_bulk`, whose copies' tags hold their seven factors)."""
     fields = dataclasses.asdict(options)
     if fields["surface"] == "cage":
         del fields["surface"]
     del fields["heat_prior"]
     del fields["stylised_variants"]
+    del fields["stylise_bulk"]
     return fields
 
 

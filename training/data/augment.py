@@ -205,36 +205,58 @@ def _skinned(character, matrices):
 STYLISED_HEAD_SCALE = (1.3, 1.9)
 STYLISED_ARM_LENGTH = (0.65, 1.0)
 STYLISED_LEG_LENGTH = (0.5, 0.85)
+# With `bulk=True`, drawn after those three: the torso widened across its first bone's axis and
+# stretched along it about that bone's head, the limbs and head that hang from it carried along at their
+# own size; hands and feet scaled uniformly about their first joint (the barrel bodies, mitten hands and
+# boots of game characters: the validation Robot's and Watermelon's torsos are what the nets call hand).
+STYLISED_TORSO_WIDTH = (1.0, 1.8)
+STYLISED_TORSO_LENGTH = (0.8, 1.3)
+STYLISED_HAND_SCALE = (0.8, 1.8)
+STYLISED_FOOT_SCALE = (0.8, 1.6)
 
 
-def stylise_character(character, bone_labels, rng):
+def stylise_character(character, bone_labels, rng, bulk=False):
     """The character's rest mesh and skeleton with stylised proportions, drawn from `rng`.
 
     bone_labels : (B,) int64 `humanoid_labels` bone labels (index into SEGMENT_LABELS, -1 unlabelled).
     Every bone whose label is head, upper_arm or upper_leg and whose parent's is not (the top of that
     chain) gets an affine map about its head: the head scaled by a factor drawn from
     STYLISED_HEAD_SCALE, an arm or leg shortened along its bone's axis by a factor from
-    STYLISED_ARM_LENGTH / STYLISED_LEG_LENGTH (one draw per kind, both sides alike). Each bone moves
-    with its ancestors' maps and its own, and the mesh follows by linear blend skinning with its
-    ground-truth weights, so the weights and labels stay the ground truth. Returns vertices (n,3),
-    heads (B,3), tails (B,3) float64 and the (head, arm, leg) factors drawn.
+    STYLISED_ARM_LENGTH / STYLISED_LEG_LENGTH (one draw per kind, both sides alike). With `bulk`, the
+    torso's top bones are widened across their axis by a factor from STYLISED_TORSO_WIDTH and stretched
+    along it by one from STYLISED_TORSO_LENGTH, a labelled bone that hangs from the torso is moved with
+    its joint but keeps its size, and hand and foot tops are scaled uniformly by factors from
+    STYLISED_HAND_SCALE / STYLISED_FOOT_SCALE (drawn after the first three, so that the draws without
+    `bulk` stay those of before). Each bone moves with its ancestors' maps and its own, and the mesh
+    follows by linear blend skinning with its ground-truth weights, so the weights and labels stay the
+    ground truth. Returns vertices (n,3), heads (B,3), tails (B,3) float64 and the factors drawn:
+    (head, arm, leg), then (torso width, torso length, hand, foot) with `bulk`.
     """
     from cagenet_engine.specification import SEGMENT_LABELS
 
     labels = np.asarray(bone_labels, dtype=np.int64)
     if labels.shape != (character.n_bones,):
         raise ValueError(f"bone_labels must have shape ({character.n_bones},), got {labels.shape}")
-    head, arm, leg = (SEGMENT_LABELS.index(name) for name in ("head", "upper_arm", "upper_leg"))
-    factors = {
-        head: rng.uniform(*STYLISED_HEAD_SCALE),
-        arm: rng.uniform(*STYLISED_ARM_LENGTH),
-        leg: rng.uniform(*STYLISED_LEG_LENGTH),
-    }
+    label = {name: SEGMENT_LABELS.index(name) for name in SEGMENT_LABELS}
+    head, arm, leg = label["head"], label["upper_arm"], label["upper_leg"]
+    drawn = [rng.uniform(*limits) for limits in (STYLISED_HEAD_SCALE, STYLISED_ARM_LENGTH,
+                                                 STYLISED_LEG_LENGTH)]
+    factors = {head: drawn[0], arm: drawn[1], leg: drawn[2]}
+    if bulk:
+        drawn += [rng.uniform(*limits) for limits in (
+            STYLISED_TORSO_WIDTH, STYLISED_TORSO_LENGTH, STYLISED_HAND_SCALE, STYLISED_FOOT_SCALE
+        )]
+        factors[label["hand"]], factors[label["foot"]] = drawn[5], drawn[6]
+    torso = label["torso"]
     # the raw arrays, not `character.skeleton()`: a bone that deforms nothing may have zero length
     parents = np.asarray(character.parents, dtype=np.int64)
     heads, tails = np.asarray(character.heads, np.float64), np.asarray(character.tails, np.float64)
     matrices = np.tile(np.eye(4), (character.n_bones, 1, 1))
     done = np.zeros(character.n_bones, bool)
+
+    def axis_of(b):
+        axis = tails[b] - heads[b]
+        return axis / max(np.linalg.norm(axis), 1e-12)
 
     def place(bone):  # parents first, without recursion (deep chains)
         chain = []
@@ -244,22 +266,31 @@ def stylise_character(character, bone_labels, rng):
         for b in reversed(chain):
             own = np.eye(4)
             parent_label = labels[parents[b]] if parents[b] >= 0 else -1
+            linear = None
             if labels[b] in factors and parent_label != labels[b]:
                 factor = factors[labels[b]]
-                if labels[b] == head:
+                if labels[b] in (head, label["hand"], label["foot"]):
                     linear = factor * np.eye(3)
                 else:
-                    axis = tails[b] - heads[b]
-                    axis = axis / max(np.linalg.norm(axis), 1e-12)
-                    linear = np.eye(3) + (factor - 1.0) * np.outer(axis, axis)
+                    linear = np.eye(3) + (factor - 1.0) * np.outer(axis_of(b), axis_of(b))
+            elif bulk and labels[b] == torso and parent_label != torso:
+                along = np.outer(axis_of(b), axis_of(b))
+                linear = drawn[3] * (np.eye(3) - along) + drawn[4] * along
+            if linear is not None:
                 own[:3, :3] = linear
                 own[:3, 3] = heads[b] - linear @ heads[b]
-            matrices[b] = (matrices[parents[b]] if parents[b] >= 0 else np.eye(4)) @ own
+            parent = matrices[parents[b]] if parents[b] >= 0 else np.eye(4)
+            if bulk and parent_label == torso and labels[b] not in (torso, -1):
+                # carried by its joint, at its own size: a translation, then its own map
+                carried = np.eye(4)
+                carried[:3, 3] = parent[:3, :3] @ heads[b] + parent[:3, 3] - heads[b]
+                parent = carried
+            matrices[b] = parent @ own
             done[b] = True
 
     for bone in range(character.n_bones):
         place(bone)
-    return (*_skinned(character, matrices), (factors[head], factors[arm], factors[leg]))
+    return (*_skinned(character, matrices), tuple(drawn))
 
 
 def _welded_vertex_normals(vertices, faces, tolerance=1e-7):

@@ -41,7 +41,7 @@ def preprocess_options(config: SegConfig):
     train_eps = (config.test_eps,) if config.no_cage else config.train_eps
     return dataset.preprocess_options(
         config, train_eps=train_eps, validation_eps=(config.test_eps,),
-        stylised_variants=config.stylised_variants,
+        stylised_variants=config.stylised_variants, stylise_bulk=config.stylise_bulk,
     )
 
 
