@@ -35,6 +35,28 @@ def style(split_id: str) -> str:
     return "realistic" if split_id.startswith(REALISTIC) else "stylised"
 
 
+def validation_set(split_path, rest=()):
+    """(split, dataset) of the split's validation samples, as the seg training runs measure them: read
+    from the preprocessing cache, built there if missing. `rest`: further `training.train seg` options."""
+    import torch
+
+    from training import config as config_module
+    from training import dataset, preprocess
+    from training.device import setup_distributed
+    from training.tasks import seg
+
+    torch.set_num_threads(1)
+    options = ["--split", str(split_path), "--threads", "1", "--workers", "1", *rest]
+    config = config_module.parse(["seg", *options])
+    context = setup_distributed(config.device)
+    split = dataset.load_split(config)
+    _, validation_options = seg.preprocess_options(config)
+    records = preprocess.preprocess_all(split.validation, validation_options, config.cache_dir, workers=1)
+    records = [r for r in records if "error" not in r]
+    samples = dataset.CageSampleDataset([[r] for r in records], **dataset.dataset_options(config, context))
+    return split, samples
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("checkpoints", nargs="+", help="seg checkpoints, NAME of NAME.npz + NAME.json")
@@ -54,22 +76,10 @@ def main(argv=None) -> dict:
     )
     args, rest = parser.parse_known_args(argv)
 
-    import torch
-
-    from training import config as config_module
-    from training import dataset, preprocess
-    from training.device import setup_distributed
     from training.model import load_model
     from training.tasks import seg
 
-    torch.set_num_threads(1)
-    config = config_module.parse(["seg", "--split", args.split, "--threads", "1", "--workers", "1", *rest])
-    context = setup_distributed(config.device)
-    split = dataset.load_split(config)
-    _, validation_options = seg.preprocess_options(config)
-    records = preprocess.preprocess_all(split.validation, validation_options, config.cache_dir, workers=1)
-    records = [r for r in records if "error" not in r]
-    val_set = dataset.CageSampleDataset([[r] for r in records], **dataset.dataset_options(config, context))
+    split, val_set = validation_set(args.split, rest)
     ids = split.ids
     results = {}
     angles = [float(a) for a in args.rotations.split(",")]
