@@ -41,6 +41,8 @@ training and inference. Numpy forward passes compute in float64 unless `dtype` s
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .checkpoint import load_checkpoint
@@ -390,13 +392,27 @@ def smooth_cage_logits(operators: CageOperators, logits, time: float = SEG_SMOOT
     return scipy.sparse.linalg.splu(scipy.sparse.csc_matrix(system)).solve(operators.mass[:, None] * x)
 
 
+def _same_setting(a, b) -> bool:
+    """Whether two checkpoint metadata values (JSON: dicts, lists, numbers, strings) are the same, floats
+    to 1e-9 relative: `np.logspace` on another machine gives HKS times that differ in the last bit."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same_setting(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_same_setting(x, y) for x, y in zip(a, b, strict=True))
+    numbers = all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in (a, b))
+    if numbers and (isinstance(a, float) or isinstance(b, float)):
+        return math.isclose(a, b, rel_tol=1e-9, abs_tol=0.0)
+    return type(a) is type(b) and a == b
+
+
 def check_ensemble_member(metadata: dict, member: dict, member_path, path) -> None:
     """CheckpointError unless the checkpoint `member` (its metadata, read from `member_path`) can join
-    the ensemble of `metadata` (read from `path`): one architecture and input, not an ensemble itself."""
+    the ensemble of `metadata` (read from `path`): one architecture and input (floats to 1e-9
+    relative), not an ensemble itself."""
     if member.get("ensemble") is not None:
         raise CheckpointError(f"ensemble member {member_path} is an ensemble itself")
     for key in ("architecture", "input"):
-        if member[key] != metadata[key]:
+        if not _same_setting(member[key], metadata[key]):
             raise CheckpointError(
                 f"ensemble member {member_path}: its {key} differs from {path}'s; the members of an "
                 "ensemble share one architecture and input"

@@ -417,6 +417,22 @@ def test_bad_ensembles_are_refused_by_name(tmp_path):
         SegNet.from_checkpoint(main)
 
 
+def test_an_ensemble_member_whose_hks_times_differ_in_the_last_bit_is_the_same_input():
+    from cagenet_engine.network import check_ensemble_member
+
+    times = [0.01, 0.0184784979742229]
+    head = {"architecture": {"width": 128, "dropout": False}, "input": {"hks_times": times}}
+    last_bit = {**head, "input": {"hks_times": [0.01, float(np.nextafter(0.0184784979742229, 1.0))]}}
+    check_ensemble_member(head, last_bit, "b", "a")  # another machine's np.logspace: accepted
+    for other, what in (
+        ({**head, "input": {"hks_times": [0.01, 0.0185]}}, "input"),
+        ({**head, "architecture": {"width": 128, "dropout": 0}}, "architecture"),
+        ({**head, "architecture": {"width": 128.5, "dropout": False}}, "architecture"),
+    ):
+        with pytest.raises(CheckpointError, match=f"its {what} differs"):
+            check_ensemble_member(head, other, "b", "a")
+
+
 def test_the_training_table_lists_an_ensemble_and_each_of_its_nets(tmp_path):
     tables = pytest.importorskip("training.evaluation.tables")
     made = _seg_checkpoints(tmp_path, 3)
