@@ -37,7 +37,7 @@ OFFSET_GRID = np.linspace(-2.0, 2.0, 41)
 def neighbours_in_tree(skip: bool) -> np.ndarray:
     """(8, 8) bool: label pairs that may touch (each label with itself, the part tree's edges, and with
     `skip` the pairs one part apart)."""
-    from cagenet_engine.specification import SEGMENT_LABELS
+    from cagenet_engine import SEGMENT_LABELS
 
     allowed = np.eye(len(SEGMENT_LABELS), dtype=bool)
     for a, b in PART_TREE:
@@ -113,8 +113,8 @@ def main(argv=None) -> dict:
     import torch
     from seg_validation import validation_set
 
+    from cagenet_engine import SEGMENT_LABELS
     from cagenet_engine.network import smooth_cage_logits
-    from cagenet_engine.specification import SEGMENT_LABELS
     from training.dataset import mesh_logits
     from training.losses import faces_from_vertex_logits
     from training.model import load_model
