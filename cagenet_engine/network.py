@@ -394,7 +394,8 @@ def smooth_cage_logits(operators: CageOperators, logits, time: float = SEG_SMOOT
 
 def _same_setting(a, b) -> bool:
     """Whether two checkpoint metadata values (JSON: dicts, lists, numbers, strings) are the same, floats
-    to 1e-9 relative: `np.logspace` on another machine gives HKS times that differ in the last bit."""
+    to 1e-9 relative, as `check_input_metadata` holds HKS times: the shipped nets' times differ in the
+    last bit from what `np.logspace` gives here (0.018478497974222907 against ...904)."""
     if isinstance(a, dict) and isinstance(b, dict):
         return a.keys() == b.keys() and all(_same_setting(a[k], b[k]) for k in a)
     if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):

@@ -6,8 +6,8 @@
 
 Both work on the ensemble's cage logits (the mean of the nets', raw and smoothed as `segment` smooths
 them) and both were tried to fix what the confusion of the shipped ensemble shows (printed first, as
-fractions of all validation faces): most errors move a boundary along a limb chain, and the rest are
-regions of one label inside a label that is not its neighbour in the body (a barrel torso called hand).
+fractions of all validation faces): most errors move a boundary between neighbouring parts, and about
+a fifth put a label beside one that is not its neighbour in the body (a barrel torso called hand).
 
 - "regions": a connected region of one label on the cage, none of whose neighbouring labels is next to
   it in the part tree (head-torso, torso-upper arm-lower arm-hand, torso-upper leg-lower leg-foot;
@@ -115,8 +115,6 @@ def main(argv=None) -> dict:
 
     from cagenet_engine import SEGMENT_LABELS
     from cagenet_engine.network import smooth_cage_logits
-    from training.dataset import mesh_logits
-    from training.losses import faces_from_vertex_logits
     from training.model import load_model
     from training.tasks import seg
 
@@ -130,10 +128,7 @@ def main(argv=None) -> dict:
     with torch.no_grad():
         for index in range(len(val_set)):
             sample = val_set[index]
-            features = seg.sample_features(sample, nets[0].seg_input)
-            raw = sum(net.eval()(sample["operators"], features) for net in nets) / len(nets)
-            raw = raw.double().cpu().numpy()
-            faces = torch.as_tensor(sample["arrays"]["face_rows"])
+            raw = seg.ensemble_cage_logits(nets, sample).double().cpu().numpy()
             names.append(split.ids[sample["record"]["character"]])
             labels.append(sample["arrays"]["face_labels"])
             for time in times:
@@ -141,9 +136,7 @@ def main(argv=None) -> dict:
                 for what, allowed in post.items():
                     cage = smoothed if allowed is None else relabel_regions(
                         smoothed, sample["arrays"]["cage_faces"], allowed)
-                    vertex = mesh_logits(sample, np.arange(len(sample["arrays"]["rows"])),
-                                         torch.as_tensor(cage, dtype=torch.float32))
-                    per_face = faces_from_vertex_logits(vertex, faces).numpy()
+                    per_face = seg.face_logits(sample, torch.as_tensor(cage, dtype=torch.float32)).numpy()
                     columns.setdefault(f"t {time:g}, {what}", []).append(
                         float(np.mean(per_face.argmax(axis=1) == labels[-1])))
                     if allowed is None:

@@ -150,12 +150,11 @@ def step_loss_factory(config: SegConfig, device: torch.device):
 
 
 @torch.no_grad()
-def predict_faces(model, sample, rotation: float = 0.0, smoothing: float = 0.0) -> np.ndarray:
-    """(m_s,) int64 predicted label of each stored face (eval mode), the character turned by `rotation`
-    radians about +Z first (which changes the input of an "xyz_hks" net only), the cage logits smoothed
-    by `smoothing` (`cagenet_engine.network.smooth_cage_logits`, as `segment` does; 0: raw, as the
-    training runs select their best epoch). `model` may be a list of nets of one input: an ensemble, whose
-    logits are the mean of theirs (as `cagenet_engine.network.SegNet` runs an ensemble checkpoint)."""
+def ensemble_cage_logits(model, sample, rotation: float = 0.0) -> torch.Tensor:
+    """(c, 8) cage logits of `model` on `sample` (eval mode), the character turned by `rotation` radians
+    about +Z first (which changes the input of an "xyz_hks" net only). `model` may be a list of nets of
+    one input: an ensemble, whose logits are the mean of theirs (as `cagenet_engine.network.SegNet` runs
+    an ensemble checkpoint)."""
     models = list(model) if isinstance(model, (list, tuple)) else [model]
     if len({m.seg_input for m in models}) != 1:
         raise ValueError("the nets of an ensemble must take one seg input")
@@ -165,13 +164,27 @@ def predict_faces(model, sample, rotation: float = 0.0, smoothing: float = 0.0) 
         features = rotate_upright(features, rotation)
     for net in models:
         net.eval()
-    logits = sum(net(sample["operators"], features) for net in models) / len(models)
+    return sum(net(sample["operators"], features) for net in models) / len(models)
+
+
+def face_logits(sample, cage_logits: torch.Tensor) -> torch.Tensor:
+    """(m_s, 8) logits of each stored face of `sample`: `cage_logits` (c, 8) mapped to the mesh rows and
+    averaged over each face's corners."""
+    vertex_logits = mesh_logits(sample, np.arange(len(sample["arrays"]["rows"])), cage_logits)
+    faces = torch.as_tensor(sample["arrays"]["face_rows"], device=cage_logits.device)
+    return faces_from_vertex_logits(vertex_logits, faces)
+
+
+@torch.no_grad()
+def predict_faces(model, sample, rotation: float = 0.0, smoothing: float = 0.0) -> np.ndarray:
+    """(m_s,) int64 predicted label of each stored face: `ensemble_cage_logits` (`model` one net or a
+    list, `rotation`), smoothed by `smoothing` (`cagenet_engine.network.smooth_cage_logits`, as `segment`
+    does; 0: raw, as the training runs select their best epoch), then `face_logits`."""
+    logits = ensemble_cage_logits(model, sample, rotation)
     if smoothing:
         smoothed = smooth_cage_logits(sample["cage_operators"], logits.double().cpu().numpy(), smoothing)
         logits = torch.as_tensor(smoothed, dtype=logits.dtype, device=logits.device)
-    vertex_logits = mesh_logits(sample, np.arange(len(sample["arrays"]["rows"])), logits)
-    faces = torch.as_tensor(sample["arrays"]["face_rows"], device=logits.device)
-    return faces_from_vertex_logits(vertex_logits, faces).argmax(dim=1).cpu().numpy()
+    return face_logits(sample, logits).argmax(dim=1).cpu().numpy()
 
 
 def validation_metrics(
