@@ -297,6 +297,7 @@ def test_config_fills_presets_derived_paths_and_keeps_explicit_values(tmp_path):
         "xyz_scale_jitter",
         "stylised_variants",
         "stylise_bulk",
+        "primitive_variants",
     }
     assert skin.weight_decay == 0.0 and "weight_decay" not in skin.as_dict()  # skinning: plain Adam
     with pytest.raises(ValueError, match="--ship with --no-cage"):
@@ -444,6 +445,38 @@ def test_stylised_segmentation_samples_add_to_the_cache_and_leave_the_others_as_
         assert not np.allclose(sample["cage_vertices"].max(axis=0), rest["cage_vertices"].max(axis=0))
     with pytest.raises(ValueError, match="segmentation samples only"):
         preprocess.PreprocessOptions(task="skin", stylised_variants=1)
+
+
+def test_primitive_segmentation_copies_carry_their_own_labels_and_skip_rigs_without_every_part(cache):
+    from cagenet_engine.specification import SEGMENT_LABELS
+    from training.data.character import load_character
+
+    path = sorted(cache["data"].glob("*.npz"))[0]
+    plain = preprocess.PreprocessOptions(
+        task="seg", eps_values=(0.02,), cage_faces=300, max_cage_faces=400, k=24, max_rows=600,
+        posed_variants=0,
+    )
+    records = preprocess.preprocess_character(path, plain, cache["pre"])
+    options = dataclasses.replace(plain, primitive_variants=1)
+    # the synthetic figure has no hands or feet: no primitive copy, the rest sample as it was
+    made = preprocess.preprocess_character(path, options, cache["pre"])
+    assert [r["path"] for r in made] == [r["path"] for r in records]
+    # with labels for all eight parts (the shins as feet, the right arm's bones as a hand chain's)
+    character = load_character(path)
+    label = SEGMENT_LABELS.index
+    names = ("torso", "torso", "head", "upper_arm", "lower_arm", "upper_arm", "hand", "upper_leg", "foot",
+             "upper_leg", "lower_leg")
+    bone_labels = np.array([label(n) for n in names])
+    variants = preprocess.make_variants(character, options, np.random.default_rng(0), bone_labels=bone_labels)
+    assert [v.tag.split("(")[0] for v in variants] == ["rest", "primitives0"]
+    copy = variants[1]
+    assert copy.face_labels is not None and copy.mesh.source_face.max() < len(copy.face_labels)
+    present = set(np.unique(copy.face_labels[copy.mesh.source_face]).tolist())
+    assert present == set(bone_labels.tolist())
+    again = preprocess.make_variants(character, options, np.random.default_rng(0), bone_labels=bone_labels)
+    assert again[1].tag == copy.tag  # the tag (the cache key) names the draws and the mesh's hash
+    with pytest.raises(ValueError, match="segmentation samples only"):
+        preprocess.PreprocessOptions(task="skin", primitive_variants=1)
 
 
 def _final_parameters(work_dir):

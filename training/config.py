@@ -435,6 +435,8 @@ class SegConfig(TrainConfig):
         Rest-pose copies per training humanoid with stylised proportions (`augment.stylise_character`).
     stylise_bulk : bool
         The stylised copies also get a reshaped torso and scaled hands and feet (`bulk=True`).
+    primitive_variants : int
+        Copies per training humanoid built of primitives around its skeleton (`training.data.primitives`).
     xyz_scale_jitter : float
         With "xyz_hks", each step rotates the upright positions about +Z by a uniform random angle and
         scales them by a uniform factor in [1 - jitter, 1 + jitter] (0: rotation only); with
@@ -476,12 +478,15 @@ class SegConfig(TrainConfig):
     xyz_scale_jitter: float = 0.1
     stylised_variants: int = 0
     stylise_bulk: bool = False
+    primitive_variants: int = 0
 
     def __post_init__(self):
         super().__post_init__()
         self.train_eps = tuple(self.train_eps)
         if self.stylised_variants < 0:
             raise ValueError(f"--stylised-variants must be >= 0, got {self.stylised_variants}")
+        if self.primitive_variants < 0:
+            raise ValueError(f"--primitive-variants must be >= 0, got {self.primitive_variants}")
         if self.stylise_bulk and not self.stylised_variants:
             raise ValueError(
                 "--stylise-bulk reshapes the stylised copies: pass --stylised-variants 1 or more"
@@ -526,6 +531,13 @@ class SegConfig(TrainConfig):
             action="store_true",
             help="the stylised copies also get a wider, longer or shorter torso and bigger or smaller hands "
             "and feet (stylise_character's bulk=True; not what the shipped nets trained on)",
+        )
+        parser.add_argument(
+            "--primitive-variants",
+            type=int,
+            help="copies per training humanoid built of primitives around its skeleton (a box, rounded "
+            "box, ellipsoid or cylinder per labelled part: the toy and robot characters the sources "
+            "lack; training.data.primitives), wild-augmented (default 0)",
         )
         parser.add_argument(
             "--label-smoothing",

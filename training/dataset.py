@@ -663,7 +663,7 @@ def preprocess_options(config: TrainConfig, *, train_eps, validation_eps, **task
     )
     validation = dataclasses.replace(
         options, eps_values=tuple(validation_eps), posed_variants=0, stylised_variants=0,
-        max_rows=config.validation_rows,
+        primitive_variants=0, max_rows=config.validation_rows,
     )
     return options, validation
 

@@ -78,6 +78,7 @@ NEUTRAL_OPTION_VALUES = {
     "init_from": None,
     "stylised_variants": 0,
     "stylise_bulk": False,
+    "primitive_variants": 0,
 }
 
 

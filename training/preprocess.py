@@ -74,6 +74,12 @@ class PreprocessOptions:
         Stylised copies also get a wider, longer or shorter torso and bigger or smaller hands and feet
         (`augment.stylise_character(..., bulk=True)`). Not in the cache key, for the same reason: the tag
         of a bulk copy holds its seven factors.
+    primitive_variants : int
+        Segmentation only: copies made of primitives around the skeleton (`training.data.primitives`:
+        a box, rounded box, ellipsoid or cylinder per labelled part; the toy and robot characters the
+        sources lack), half of them around a sampled frame's pose, wild-augmented, after the stylised
+        ones (0: none; none either for a rig that lacks one of the eight parts). Not in the cache key,
+        for the same reason: the tag holds the draws and a hash of the primitive mesh.
     bone_distance_resolution : int
         Voxels along the cage's longest side for `volumetric_bone_distance`.
     seed : int
@@ -97,6 +103,7 @@ class PreprocessOptions:
     posed_variants: int = 2
     stylised_variants: int = 0
     stylise_bulk: bool = False
+    primitive_variants: int = 0
     bone_distance_resolution: int = 64
     seed: int = 0
     surface: str = "cage"
@@ -119,6 +126,8 @@ class PreprocessOptions:
             raise ValueError("max_rows must be >= 16, posed_variants >= 0 and k >= 1")
         if self.stylised_variants < 0 or (self.stylised_variants and self.task != "seg"):
             raise ValueError("stylised_variants must be >= 0, and is for segmentation samples only")
+        if self.primitive_variants < 0 or (self.primitive_variants and self.task != "seg"):
+            raise ValueError("primitive_variants must be >= 0, and is for segmentation samples only")
         if self.heat_prior and (self.task != "skin" or self.surface != "cage"):
             raise ValueError("heat_prior is for skinning samples on a cage")
 
@@ -138,6 +147,9 @@ class MeshVariant:
         Every bone of the character in the variant's pose.
     frame : int
         Sampled animation frame used for the pose, -1 for the rest pose.
+    face_labels : (m_s,) int64 or None
+        Labels of the faces `mesh.source_face` points into, for a mesh not made from the rest mesh (a
+        primitive copy: `source_vertex` / `source_face` then index its own mesh); None: the rest mesh's.
     """
 
     tag: str
@@ -145,6 +157,7 @@ class MeshVariant:
     heads: np.ndarray
     tails: np.ndarray
     frame: int
+    face_labels: np.ndarray | None = None
 
 
 def mirror_pairs(vertices: np.ndarray, tolerance: float = MIRROR_TOLERANCE) -> np.ndarray:
@@ -221,6 +234,28 @@ def make_variants(
         stylised = augment.WildMesh.from_arrays(vertices, character.faces, character.part_ids)
         tag = f"stylised{index}(" + ",".join(f"{f:.3f}" for f in factors) + f")+wild{index}"
         variants.append(MeshVariant(tag, augment.random_wild(stylised, rng), heads, tails, -1))
+    if options.primitive_variants and bone_labels is None:
+        raise ValueError("primitive variants need the character's humanoid bone labels")
+    # a rig without every part (no lower arms, no head: a kart driver's) makes no primitive copies
+    from cagenet_engine.specification import SEGMENT_LABELS
+
+    labelled = np.asarray(bone_labels if bone_labels is not None else [], np.int64)
+    every_part = len(np.unique(labelled[labelled >= 0])) == len(SEGMENT_LABELS)
+    for index in range(options.primitive_variants if every_part else 0):
+        from training.data.primitives import primitive_character
+
+        frame, body, heads, tails = -1, character.vertices, character.heads, character.tails
+        if n_frames and rng.random() < 0.5:
+            frame = int(rng.integers(n_frames))
+            body, heads, tails = augment.pose_character(character, frame)
+        vertices, faces, part_ids, face_labels, drawn = primitive_character(
+            heads, tails, character.parents, bone_labels, rng, bounds=(body.min(axis=0), body.max(axis=0))
+        )
+        digest = hashlib.sha256(np.round(vertices, 9).tobytes() + faces.tobytes()).hexdigest()[:12]
+        pose = "rest" if frame < 0 else f"pose{frame}"
+        tag = f"primitives{index}({drawn},{pose},{digest})+wild{index}"
+        mesh = augment.random_wild(augment.WildMesh.from_arrays(vertices, faces, part_ids), rng)
+        variants.append(MeshVariant(tag, mesh, heads, tails, frame, face_labels=face_labels))
     return variants
 
 
@@ -335,7 +370,8 @@ def preprocess_character(character_path: Path, options: PreprocessOptions, cache
     load_seconds = time.perf_counter() - loading
     records = []
     for variant in variants:
-        mirror = variant_mirror(variant, rest_mirror)
+        # mirror partners are for skinning rows, through the rest mesh (a primitive copy has none)
+        mirror = variant_mirror(variant, rest_mirror) if variant.face_labels is None else None
         row_rng = np.random.default_rng([options.seed, int(_hash(name, variant.tag)[:8], 16)])
         for eps in options.eps_values:
             key = _hash(
@@ -397,7 +433,8 @@ def preprocess_character(character_path: Path, options: PreprocessOptions, cache
                     bone_mirror=bone_mirror,
                 )
             else:
-                face_labels = rest_face_labels[mesh.source_face]
+                source_labels = rest_face_labels if variant.face_labels is None else variant.face_labels
+                face_labels = source_labels[mesh.source_face]
                 rows, face_rows, keep = _face_subset(mesh.faces, options.max_rows, row_rng)
                 arrays.update(
                     face_rows=face_rows,
@@ -481,6 +518,7 @@ def _key_options(options: PreprocessOptions) -> dict:
     del fields["heat_prior"]
     del fields["stylised_variants"]
     del fields["stylise_bulk"]
+    del fields["primitive_variants"]
     return fields
 
 

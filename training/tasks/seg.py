@@ -42,6 +42,7 @@ def preprocess_options(config: SegConfig):
     return dataset.preprocess_options(
         config, train_eps=train_eps, validation_eps=(config.test_eps,),
         stylised_variants=config.stylised_variants, stylise_bulk=config.stylise_bulk,
+        primitive_variants=config.primitive_variants,
     )
 
 
