@@ -428,12 +428,17 @@ def test_preprocessing_is_cached_and_carries_the_ground_truth(cache):
     np.testing.assert_allclose(mvc.sum(axis=1), 1.0, atol=1e-5)
 
 
-def test_stylised_segmentation_samples_add_to_the_cache_and_leave_the_others_as_they_were(cache):
-    path = sorted(cache["data"].glob("*.npz"))[0]
-    plain = preprocess.PreprocessOptions(
+def tiny_seg_options():
+    """Segmentation preprocessing options for a unit test: the rest mesh alone, 300-face cages, k = 24."""
+    return preprocess.PreprocessOptions(
         task="seg", eps_values=(0.02,), cage_faces=300, max_cage_faces=400, k=24, max_rows=600,
         posed_variants=0,
     )
+
+
+def test_stylised_segmentation_samples_add_to_the_cache_and_leave_the_others_as_they_were(cache):
+    path = sorted(cache["data"].glob("*.npz"))[0]
+    plain = tiny_seg_options()
     records = preprocess.preprocess_character(path, plain, cache["pre"])
     assert [r["variant"] for r in records] == ["rest"]
     stylised = preprocess.preprocess_character(
@@ -452,10 +457,7 @@ def test_primitive_segmentation_copies_carry_their_own_labels_and_skip_rigs_with
     from training.data.character import load_character
 
     path = sorted(cache["data"].glob("*.npz"))[0]
-    plain = preprocess.PreprocessOptions(
-        task="seg", eps_values=(0.02,), cage_faces=300, max_cage_faces=400, k=24, max_rows=600,
-        posed_variants=0,
-    )
+    plain = tiny_seg_options()
     records = preprocess.preprocess_character(path, plain, cache["pre"])
     options = dataclasses.replace(plain, primitive_variants=1)
     # the synthetic figure has no hands or feet: no primitive copy, the rest sample as it was

@@ -236,14 +236,13 @@ def make_variants(
         variants.append(MeshVariant(tag, augment.random_wild(stylised, rng), heads, tails, -1))
     if options.primitive_variants and bone_labels is None:
         raise ValueError("primitive variants need the character's humanoid bone labels")
-    # a rig without every part (no lower arms, no head: a kart driver's) makes no primitive copies
     from cagenet_engine.specification import SEGMENT_LABELS
+    from training.data.primitives import primitive_character
 
+    # a rig without every part (no lower arms, no head: a kart driver's) makes no primitive copies
     labelled = np.asarray(bone_labels if bone_labels is not None else [], np.int64)
     every_part = len(np.unique(labelled[labelled >= 0])) == len(SEGMENT_LABELS)
     for index in range(options.primitive_variants if every_part else 0):
-        from training.data.primitives import primitive_character
-
         frame, body, heads, tails = -1, character.vertices, character.heads, character.tails
         if n_frames and rng.random() < 0.5:
             frame = int(rng.integers(n_frames))
