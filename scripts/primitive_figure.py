@@ -24,7 +24,6 @@ PICKS = (
     ("Zombie-203d76f29b12c585-v1.npz", 5, True),
     ("Knight-60428e3abc09ba83-v1.npz", 8, True),
 )
-LIGHT = np.array([0.3, -0.6, 0.75])
 
 
 def main(argv=None) -> None:
@@ -36,16 +35,16 @@ def main(argv=None) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
     from cagenet_engine.specification import SEGMENT_LABELS
     from training.data import augment, seglabels
     from training.data.character import load_character
     from training.data.primitives import primitive_character
+    from training.evaluation.figures import draw_mesh
 
-    figure = plt.figure(figsize=(12, 3.6))
-    colours = plt.get_cmap("tab10")
-    for index, (name, seed, posed) in enumerate(PICKS):
+    figure, axes_row = plt.subplots(1, len(PICKS), figsize=(12, 3.6))
+    colours = np.asarray(matplotlib.colormaps["tab10"].colors)[:, :3]  # as the results' segmentation figures
+    for axes, (name, seed, posed) in zip(axes_row, PICKS, strict=True):
         character = load_character(args.data / name)
         labels = seglabels.character_labels(character)
         rng = np.random.default_rng(seed)
@@ -55,21 +54,10 @@ def main(argv=None) -> None:
         V, F, _, face_labels, drawn = primitive_character(
             heads, tails, character.parents, labels.bone_labels, rng, bounds=(body.min(0), body.max(0))
         )
-        axes = figure.add_subplot(1, len(PICKS), index + 1, projection="3d")
-        normal = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-        normal /= np.linalg.norm(normal, axis=1, keepdims=True) + 1e-12
-        shade = 0.55 + 0.45 * np.clip(normal @ LIGHT, 0.0, 1.0)
-        rgb = colours(face_labels % 10)[:, :3] * shade[:, None]
-        axes.add_collection3d(Poly3DCollection(V[F], facecolors=rgb, edgecolor="none"))
-        centre, radius = (V.min(0) + V.max(0)) / 2, np.ptp(V, axis=0).max() / 2
-        axes.set_xlim(centre[0] - radius, centre[0] + radius)
-        axes.set_ylim(centre[1] - radius, centre[1] + radius)
-        axes.set_zlim(centre[2] - radius, centre[2] + radius)
-        axes.view_init(12, -70)
-        axes.set_axis_off()
+        draw_mesh(axes, V, F, colours[face_labels])
         pose = "posed" if posed else "rest"
         axes.set_title(f"{name.split('-')[0]} ({pose}): {drawn.split(',')[0]}", fontsize=9)
-    handles = [plt.Rectangle((0, 0), 1, 1, color=colours(k)) for k in range(len(SEGMENT_LABELS))]
+    handles = [plt.Rectangle((0, 0), 1, 1, color=colours[k]) for k in range(len(SEGMENT_LABELS))]
     figure.legend(handles, SEGMENT_LABELS, loc="lower center", ncol=len(SEGMENT_LABELS), fontsize=8,
                   frameon=False)
     plt.tight_layout(rect=(0, 0.07, 1, 1))

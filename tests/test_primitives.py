@@ -35,11 +35,12 @@ def test_every_part_is_a_closed_outward_primitive_labelled_as_its_bones():
     from cagenet_engine.specification import SEGMENT_LABELS
 
     heads, tails, parents, labels = _skeleton()
-    for seed in range(6):  # every style comes up among these draws
+    styles = set()
+    for seed in range(12):  # every style comes up among these draws
         vertices, faces, part_ids, face_labels, drawn = primitive_character(
             heads, tails, parents, labels, np.random.default_rng(seed)
         )
-        assert drawn.split(",")[0] in ("boxes", "round", "mixed")
+        styles.add(drawn.split(",")[0])
         # one part per chain of one label: torso, head, 2 x (upper arm, lower arm, hand, upper leg, ...)
         assert len(np.unique(part_ids)) == 14
         assert np.array_equal(np.bincount(face_labels, minlength=8) > 0, np.ones(8, bool))
@@ -60,7 +61,8 @@ def test_every_part_is_a_closed_outward_primitive_labelled_as_its_bones():
         assert head[:, 2].mean() > 0.4
         feet = face_labels == SEGMENT_LABELS.index("foot")
         assert vertices[faces[feet]][..., 2].mean() < vertices[faces[~feet]][..., 2].mean()
-    again = primitive_character(heads, tails, parents, labels, np.random.default_rng(5))
+    assert styles == {"boxes", "round", "mixed"}
+    again = primitive_character(heads, tails, parents, labels, np.random.default_rng(11))
     np.testing.assert_array_equal(again[0], vertices)
 
 

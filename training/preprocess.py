@@ -234,15 +234,25 @@ def make_variants(
         stylised = augment.WildMesh.from_arrays(vertices, character.faces, character.part_ids)
         tag = f"stylised{index}(" + ",".join(f"{f:.3f}" for f in factors) + f")+wild{index}"
         variants.append(MeshVariant(tag, augment.random_wild(stylised, rng), heads, tails, -1))
-    if options.primitive_variants and bone_labels is None:
-        raise ValueError("primitive variants need the character's humanoid bone labels")
+    if options.primitive_variants:
+        variants += _primitive_variants(character, options, rng, bone_labels)
+    return variants
+
+
+def _primitive_variants(character, options: PreprocessOptions, rng, bone_labels) -> list[MeshVariant]:
+    """`options.primitive_variants` copies of the character built of primitives (`make_variants`)."""
     from cagenet_engine.specification import SEGMENT_LABELS
+    from training.data import augment
     from training.data.primitives import primitive_character
 
-    # a rig without every part (no lower arms, no head: a kart driver's) makes no primitive copies
-    labelled = np.asarray(bone_labels if bone_labels is not None else [], np.int64)
-    every_part = len(np.unique(labelled[labelled >= 0])) == len(SEGMENT_LABELS)
-    for index in range(options.primitive_variants if every_part else 0):
+    if bone_labels is None:
+        raise ValueError("primitive variants need the character's humanoid bone labels")
+    labelled = np.asarray(bone_labels, np.int64)
+    if len(np.unique(labelled[labelled >= 0])) < len(SEGMENT_LABELS):
+        return []  # a rig without every part (no lower arms, no head: a kart driver's) makes none
+    variants = []
+    n_frames = character.n_frames
+    for index in range(options.primitive_variants):
         frame, body, heads, tails = -1, character.vertices, character.heads, character.tails
         if n_frames and rng.random() < 0.5:
             frame = int(rng.integers(n_frames))

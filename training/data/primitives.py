@@ -71,23 +71,16 @@ def _shape(points: np.ndarray, kind: str, roundness: float) -> np.ndarray:
 
 def _parts(parents: np.ndarray, labels: np.ndarray) -> list[np.ndarray]:
     """Groups of bone indices: labelled bones joined to their parent when both carry the same label."""
+    import scipy.sparse
+    from scipy.sparse.csgraph import connected_components
+
     n = len(parents)
-    root = np.arange(n)
-
-    def find(b):
-        while root[b] != b:
-            root[b] = root[root[b]]
-            b = root[b]
-        return b
-
-    for b in range(n):
-        p = parents[b]
-        if labels[b] >= 0 and p >= 0 and labels[p] == labels[b]:
-            root[find(b)] = find(p)
-    groups: dict[int, list[int]] = {}
-    for b in np.flatnonzero(labels >= 0):
-        groups.setdefault(int(find(b)), []).append(int(b))
-    return [np.asarray(g, np.int64) for g in groups.values()]
+    child = np.flatnonzero((labels >= 0) & (parents >= 0))
+    child = child[labels[parents[child]] == labels[child]]
+    graph = scipy.sparse.coo_matrix((np.ones(len(child)), (child, parents[child])), shape=(n, n))
+    _, component = connected_components(graph, directed=False)
+    labelled = np.flatnonzero(labels >= 0)
+    return [labelled[component[labelled] == c] for c in dict.fromkeys(component[labelled].tolist())]
 
 
 def primitive_character(heads, tails, parents, bone_labels, rng: np.random.Generator, bounds=None):
@@ -129,21 +122,21 @@ def primitive_character(heads, tails, parents, bone_labels, rng: np.random.Gener
     vertices, faces, part_ids, face_labels = [], [], [], []
     count = 0
     parts = _parts(parents, labels)
-    neck = [heads[bones[~np.isin(parents[bones], bones)][0]] for bones in parts
-            if labels[bones[0]] == name["head"]]
-    for index, bones in enumerate(parts):
+    # each part's root: its bone whose parent lies outside it (the shoulder, hip, wrist, neck, pelvis)
+    roots = [bones[~np.isin(parents[bones], bones)][0] for bones in parts]
+    neck = [heads[root] for root, bones in zip(roots, parts, strict=True) if labels[bones[0]] == name["head"]]
+    for index, (bones, root) in enumerate(zip(parts, roots, strict=True)):
         label = int(labels[bones[0]])
         # the part's joints: its bones' heads, the heads of the labelled bones that hang from it (where
         # the next part starts) and the tails of its bones with no child in the part (a fingertip, the
         # knee's bone ending at the ankle); not the other tails, which may point anywhere (a root's)
         attached = np.flatnonzero(np.isin(parents, bones) & (labels >= 0) & (labels != label))
-        inner_parent = np.zeros(len(heads), bool)
-        inner_parent[parents[bones][np.isin(parents[bones], bones)]] = True
-        points = np.concatenate([heads[bones], heads[attached], tails[bones[~inner_parent[bones]]]])
+        ends = bones[~np.isin(bones, parents[bones])]
+        points = np.concatenate([heads[bones], heads[attached], tails[ends]])
         centre = points.mean(axis=0)
-        # the part's axis: from its root's head (the shoulder, hip, wrist, neck or pelvis joint) to the
-        # neck for the torso, else to the joint of the part farthest from it (the wrist, a fingertip)
-        root_head = heads[bones[~np.isin(parents[bones], bones)][0]]
+        # the part's axis: from its root's head to the neck for the torso, else to the joint of the part
+        # farthest from it (the wrist, a fingertip)
+        root_head = heads[root]
         if label == name["torso"] and neck and np.linalg.norm(neck[0] - root_head) > 1e-6:
             axis = neck[0] - root_head
         else:
@@ -153,7 +146,7 @@ def primitive_character(heads, tails, parents, bone_labels, rng: np.random.Gener
         axis = axis / np.linalg.norm(axis)
         spread = points - centre
         across = spread - np.outer(spread @ axis, axis)
-        _, _, vt = np.linalg.svd(across if len(across) > 1 else np.eye(3), full_matrices=True)
+        _, _, vt = np.linalg.svd(across)  # a part has a head and an end's tail: two points at least
         second = vt[0] - (vt[0] @ axis) * axis
         if np.linalg.norm(second) < 1e-9:
             second = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
