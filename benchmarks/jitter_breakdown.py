@@ -41,8 +41,9 @@ from training.evaluation.measure import (
 
 
 def true_weld(character, mesh):
-    """(representative, welded faces, fraction) of `mesh` (a soup of `character`'s rest mesh) joining
-    exactly the copies of one welded source vertex: what `weld_for_heat` would return if it were right."""
+    """((representative, welded faces, fraction), truth) for `mesh`, a soup of `character`'s rest mesh: the
+    weld joining exactly the copies of one welded source vertex (what `weld_for_heat` would return if it
+    were right), and `truth`, the welded source vertex of every soup vertex."""
     source = np.asarray(character.vertices, np.float64)
     extent = float(np.ptp(source, axis=0).max())
     clean = weld._weld(source, np.asarray(character.faces), weld.WELD_FRACTION * extent,
@@ -51,7 +52,12 @@ def true_weld(character, mesh):
     first = np.full(len(source), len(mesh.vertices), np.int64)
     np.minimum.at(first, truth, np.arange(len(mesh.vertices)))
     representative = first[truth]
-    return representative, weld.welded_faces(mesh.faces, representative), weld.SOUP_WELD_FRACTION, truth
+    return (representative, weld.welded_faces(mesh.faces, representative), weld.SOUP_WELD_FRACTION), truth
+
+
+def l1(weights, target):
+    """RigNet's L1 of (n,B) weights against the artists' (n,B)."""
+    return metrics.skinning_metrics(np.asarray(weights, np.float64), target)["l1"]
 
 
 def weld_errors(truth, representative):
@@ -79,18 +85,15 @@ def main(argv=None):
         mesh = make_variant(character, "soup_jitter", variant_rng(relative_path, "soup_jitter", args.seed))
         soup_target = target[mesh.source_vertex]
 
-        def l1(weights, want):
-            return metrics.skinning_metrics(weights.astype(np.float64), want)["l1"]
-
         clean_weights = bone_heat_weights(clean.vertices, clean.faces, skeleton, part_ids=clean.part_ids)
         clean_l1 = l1(clean_weights, target)
         corner_l1 = l1(clean_weights[mesh.source_vertex], soup_target)
         made = weld.weld_for_heat(mesh.vertices, mesh.faces, part_ids=mesh.part_ids)
         jitter_l1 = l1(bone_heat_weights(mesh.vertices, mesh.faces, skeleton, part_ids=mesh.part_ids,
                                          weld=made), soup_target)
-        *truth_weld, truth = true_weld(character, mesh)
+        right, truth = true_weld(character, mesh)
         true_l1 = l1(bone_heat_weights(mesh.vertices, mesh.faces, skeleton, part_ids=mesh.part_ids,
-                                       weld=tuple(truth_weld)), soup_target)
+                                       weld=right), soup_target)
         extent = float(np.ptp(mesh.vertices, axis=0).max())
         joins = weld._matching_edge_joins(mesh.vertices, mesh.faces, weld.SOUP_EDGE_FRACTION * extent,
                                           mesh.part_ids).reshape(-1, 2, 2)
