@@ -89,6 +89,58 @@ def test_aligned_training_steps_draw_the_signs_and_turn_little():
     assert seg_task.ALIGNED_TURN <= np.radians(30)
 
 
+def test_flattened_hks_keeps_the_positions_and_only_the_mean_of_each_hks_column():
+    torch = pytest.importorskip("torch")
+    seg_task = pytest.importorskip("training.tasks.seg")
+    vertices, faces = tall_sphere()
+    operators = CageOperators.compute(vertices, faces, k=K)
+    features = torch.as_tensor(segmentation_features(operators, vertices, seg_input="xyz_hks"))
+    flat = seg_task.flatten_hks(features).numpy()
+    np.testing.assert_array_equal(flat[:, :3], features[:, :3].numpy())
+    means = features[:, 3:].numpy().mean(axis=0)
+    np.testing.assert_allclose(flat[:, 3:], np.broadcast_to(means, flat[:, 3:].shape))
+    assert np.ptp(features[:, 3:].numpy(), axis=0).min() > 0  # the HKS did tell vertices apart
+
+
+def test_hks_dropout_flattens_about_its_share_of_the_training_steps(tmp_path, monkeypatch):
+    pytest.importorskip("torch")
+    from test_training import TINY, data_arguments, write_cache
+
+    from training import config, train
+    from training.tasks import seg as seg_task
+
+    with pytest.raises(ValueError, match="--hks-dropout must lie in"):
+        config.parse(["seg", "--seg-input", "xyz_hks", "--hks-dropout", "1"])
+    with pytest.raises(ValueError, match="only the positions: pass --seg-input xyz_hks"):
+        config.parse(["seg", "--hks-dropout", "0.5"])
+    import os
+
+    os.environ.setdefault("CAGENET_MVC_BACKEND", "numpy")  # as test_training's cache fixture
+    calls = []
+    flatten = seg_task.flatten_hks
+    monkeypatch.setattr(seg_task, "flatten_hks", lambda features: calls.append(1) or flatten(features))
+    steps = []
+    step_loss_factory = seg_task.step_loss_factory
+
+    def counting_factory(*args, **kwargs):
+        step = step_loss_factory(*args, **kwargs)
+        return lambda *a, **k: steps.append(1) or step(*a, **k)
+
+    monkeypatch.setattr(seg_task, "step_loss_factory", counting_factory)
+    data_dir, split = write_cache(tmp_path / "characters")
+    cache = {"data": data_dir, "split": split, "pre": tmp_path / "preprocess"}
+    work = tmp_path / "seg_dropout"
+    train.main(
+        ["seg", *data_arguments(cache), "--work-dir", str(work), "--seg-input", "xyz_hks",
+         "--hks-dropout", "0.5", "--train-eps", "0.02", "--test-eps", "0.02", "--posed-variants", "0",
+         "--faces-per-step", "512", "--epochs", "4", "--width", "16", *TINY]
+    )
+    metadata = json.loads((work / "seg.json").read_text())
+    assert metadata["training"]["hyper_parameters"]["hks_dropout"] == 0.5
+    # 8 steps, each flattened with probability 1/2 (seeded): some are, some are not
+    assert len(steps) >= 8 and 0 < len(calls) < len(steps), (len(calls), len(steps))
+
+
 def test_upright_positions_refuse_flat_cages_and_bad_shapes():
     vertices, faces = tall_sphere()
     mass = np.ones(len(vertices))

@@ -441,6 +441,10 @@ class SegConfig(TrainConfig):
         With "xyz_hks", each step rotates the upright positions about +Z by a uniform random angle and
         scales them by a uniform factor in [1 - jitter, 1 + jitter] (0: rotation only); with
         "xyz_aligned_hks" the same scale, random signs of x and y and a turn of at most ALIGNED_TURN.
+    hks_dropout : float
+        With positions among the inputs, the probability that a training step sees every HKS column
+        replaced by its mean over the cage (`training.tasks.seg.flatten_hks`), so that the net must
+        label such steps from the positions alone (0: off; validation never).
     """
 
     TASK: ClassVar[str] = "seg"
@@ -479,6 +483,7 @@ class SegConfig(TrainConfig):
     stylised_variants: int = 0
     stylise_bulk: bool = False
     primitive_variants: int = 0
+    hks_dropout: float = 0.0
 
     def __post_init__(self):
         super().__post_init__()
@@ -495,6 +500,12 @@ class SegConfig(TrainConfig):
             raise ValueError(f"--seg-input must be one of {', '.join(SEG_INPUTS)}, got {self.seg_input!r}")
         if not 0.0 <= self.xyz_scale_jitter < 1.0:
             raise ValueError(f"--xyz-scale-jitter must lie in [0, 1) (0: off), got {self.xyz_scale_jitter}")
+        if not 0.0 <= self.hks_dropout < 1.0:
+            raise ValueError(f"--hks-dropout must lie in [0, 1) (0: off), got {self.hks_dropout}")
+        if self.hks_dropout and self.seg_input == "hks":
+            raise ValueError(
+                "--hks-dropout leaves a step only the positions: pass --seg-input xyz_hks or xyz_aligned_hks"
+            )
         if self.width < 0:
             raise ValueError(f"--width must be >= 1 (or 0 for the default), got {self.width}")
         if not 0.0 <= self.label_smoothing < 1.0:
@@ -562,6 +573,13 @@ class SegConfig(TrainConfig):
             type=float,
             help=f"with xyz_hks, scale the positions by a random factor in [1 - J, 1 + J] each step "
             f"(default {default['xyz_scale_jitter']}; 0: rotation only)",
+        )
+        parser.add_argument(
+            "--hks-dropout",
+            type=float,
+            help="with positions among the inputs, the probability that a training step replaces every "
+            "HKS column by its mean over the cage, so that the net learns to label from the positions "
+            "too (default 0: off)",
         )
 
 

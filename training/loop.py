@@ -79,6 +79,7 @@ NEUTRAL_OPTION_VALUES = {
     "stylised_variants": 0,
     "stylise_bulk": False,
     "primitive_variants": 0,
+    "hks_dropout": 0.0,
 }
 
 

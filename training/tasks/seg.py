@@ -5,7 +5,8 @@ Data: the humanoid characters of the character cache (those `training.data.segla
 in the upright frame (z up, unit height, `cagenet_engine.network.upright_positions`) then HKS
 ("xyz_hks"), both from `cagenet_engine.network.segmentation_features` as at inference; with positions
 each training step rotates them about +Z by a random angle and scales them by a random factor in
-[1 - xyz_scale_jitter, 1 + xyz_scale_jitter] (validation: neither). Cage-offset augmentation: each
+[1 - xyz_scale_jitter, 1 + xyz_scale_jitter], and with probability hks_dropout has its HKS flattened to
+their means over the cage (`flatten_hks`; validation: none of these). Cage-offset augmentation: each
 training mesh has cages at every `train_eps` offset (paper 0.005, 0.01, 0.015, 0.02) and one of them is
 drawn per mesh per epoch; validation uses `test_eps` (0.005). Each training character gives its rest pose plus
 `posed_variants` posed and wild-augmented copies.
@@ -114,14 +115,25 @@ def rotate_upright(
     return torch.cat([features[:, :n] @ rotation.T, features[:, n:]], dim=1)
 
 
+def flatten_hks(features: torch.Tensor) -> torch.Tensor:
+    """(c, C_in) "xyz_hks" / "xyz_aligned_hks" features with every HKS column (those after the positions)
+    replaced by its mean over the cage: the positions unchanged, nothing left that tells one vertex from
+    another but where it is."""
+    n = len(UPRIGHT_FEATURE_NAMES)
+    hks = features[:, n:]
+    return torch.cat([features[:, :n], hks.mean(dim=0, keepdim=True).expand_as(hks)], dim=1)
+
+
 def step_loss_factory(config: SegConfig, device: torch.device):
     """The per-sample training step: forward on the cage, P rows of the drawn faces, face cross-entropy.
 
-    With positions among the inputs, a random rotation about +Z and scale (`rotate_upright`) per step.
+    With positions among the inputs, a random rotation about +Z and scale (`rotate_upright`) per step,
+    and with probability `hks_dropout` the HKS flattened (`flatten_hks`).
     """
     per_step = int(config.faces_per_step)
     label_smoothing = float(config.label_smoothing)
     seg_input, jitter = config.seg_input, float(config.xyz_scale_jitter)
+    hks_dropout = float(config.hks_dropout)
 
     def step_loss(model, sample, rng):
         arrays, tensors = sample["arrays"], sample["tensors"]
@@ -139,6 +151,9 @@ def step_loss_factory(config: SegConfig, device: torch.device):
             scale = rng.uniform(1.0 - jitter, 1.0 + jitter) if jitter else 1.0
             signs = rng.choice([-1.0, 1.0], size=2) if aligned else (1.0, 1.0)
             features = rotate_upright(features, angle, scale, signs=signs)
+            # drawn only when asked, so that runs without it draw what they drew before
+            if hks_dropout and rng.random() < hks_dropout:
+                features = flatten_hks(features)
         cage_logits = model(sample["operators"], features)
         return segmentation_loss(
             mesh_logits(sample, rows, cage_logits),
