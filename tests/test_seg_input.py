@@ -77,12 +77,36 @@ def test_aligned_positions_are_the_same_whatever_the_turn_and_put_the_widest_spr
     assert not np.allclose(aligned_positions(vertices[:, [0, 2, 1]], mass), aligned, atol=1e-3)
 
 
-def test_aligned_training_steps_draw_the_signs_and_turn_little():
+def sphere_features(seg_input):
+    """(c, C_in) torch features of `tall_sphere` as the seg net reads them (`seg_input` with positions)."""
     torch = pytest.importorskip("torch")
-    seg_task = pytest.importorskip("training.tasks.seg")
     vertices, faces = tall_sphere()
     operators = CageOperators.compute(vertices, faces, k=K)
-    features = torch.as_tensor(segmentation_features(operators, vertices, seg_input="xyz_aligned_hks"))
+    return torch.as_tensor(segmentation_features(operators, vertices, seg_input=seg_input))
+
+
+def tiny_xyz_seg_run(tmp_path, monkeypatch, name, *options, epochs=1):
+    """The metadata of a tiny "xyz_hks" seg run on test_training's synthetic cache, with `options` added."""
+    pytest.importorskip("torch")
+    from test_training import TINY, data_arguments, write_cache
+
+    from training import train
+
+    monkeypatch.setenv("CAGENET_MVC_BACKEND", "numpy")  # as test_training's cache fixture
+    data_dir, split = write_cache(tmp_path / "characters")
+    cache = {"data": data_dir, "split": split, "pre": tmp_path / "preprocess"}
+    work = tmp_path / name
+    train.main(
+        ["seg", *data_arguments(cache), "--work-dir", str(work), "--seg-input", "xyz_hks", *options,
+         "--train-eps", "0.02", "--test-eps", "0.02", "--posed-variants", "0", "--faces-per-step", "512",
+         "--epochs", str(epochs), "--width", "16", *TINY]
+    )
+    return work, json.loads((work / "seg.json").read_text())
+
+
+def test_aligned_training_steps_draw_the_signs_and_turn_little():
+    seg_task = pytest.importorskip("training.tasks.seg")
+    features = sphere_features("xyz_aligned_hks")
     mirrored = seg_task.rotate_upright(features, 0.0, signs=(-1.0, 1.0)).numpy()
     np.testing.assert_allclose(mirrored[:, 0], -features[:, 0].numpy())
     np.testing.assert_allclose(mirrored[:, 1:], features[:, 1:].numpy())
@@ -90,11 +114,8 @@ def test_aligned_training_steps_draw_the_signs_and_turn_little():
 
 
 def test_flattened_hks_keeps_the_positions_and_only_the_mean_of_each_hks_column():
-    torch = pytest.importorskip("torch")
     seg_task = pytest.importorskip("training.tasks.seg")
-    vertices, faces = tall_sphere()
-    operators = CageOperators.compute(vertices, faces, k=K)
-    features = torch.as_tensor(segmentation_features(operators, vertices, seg_input="xyz_hks"))
+    features = sphere_features("xyz_hks")
     flat = seg_task.flatten_hks(features).numpy()
     np.testing.assert_array_equal(flat[:, :3], features[:, :3].numpy())
     means = features[:, 3:].numpy().mean(axis=0)
@@ -104,18 +125,13 @@ def test_flattened_hks_keeps_the_positions_and_only_the_mean_of_each_hks_column(
 
 def test_hks_dropout_flattens_about_its_share_of_the_training_steps(tmp_path, monkeypatch):
     pytest.importorskip("torch")
-    from test_training import TINY, data_arguments, write_cache
-
-    from training import config, train
+    from training import config
     from training.tasks import seg as seg_task
 
     with pytest.raises(ValueError, match="--hks-dropout must lie in"):
         config.parse(["seg", "--seg-input", "xyz_hks", "--hks-dropout", "1"])
     with pytest.raises(ValueError, match="only the positions: pass --seg-input xyz_hks"):
         config.parse(["seg", "--hks-dropout", "0.5"])
-    import os
-
-    os.environ.setdefault("CAGENET_MVC_BACKEND", "numpy")  # as test_training's cache fixture
     calls = []
     flatten = seg_task.flatten_hks
     monkeypatch.setattr(seg_task, "flatten_hks", lambda features: calls.append(1) or flatten(features))
@@ -127,15 +143,7 @@ def test_hks_dropout_flattens_about_its_share_of_the_training_steps(tmp_path, mo
         return lambda *a, **k: steps.append(1) or step(*a, **k)
 
     monkeypatch.setattr(seg_task, "step_loss_factory", counting_factory)
-    data_dir, split = write_cache(tmp_path / "characters")
-    cache = {"data": data_dir, "split": split, "pre": tmp_path / "preprocess"}
-    work = tmp_path / "seg_dropout"
-    train.main(
-        ["seg", *data_arguments(cache), "--work-dir", str(work), "--seg-input", "xyz_hks",
-         "--hks-dropout", "0.5", "--train-eps", "0.02", "--test-eps", "0.02", "--posed-variants", "0",
-         "--faces-per-step", "512", "--epochs", "4", "--width", "16", *TINY]
-    )
-    metadata = json.loads((work / "seg.json").read_text())
+    _, metadata = tiny_xyz_seg_run(tmp_path, monkeypatch, "seg_dropout", "--hks-dropout", "0.5", epochs=4)
     assert metadata["training"]["hyper_parameters"]["hks_dropout"] == 0.5
     # 8 steps, each flattened with probability 1/2 (seeded): some are, some are not
     assert len(steps) >= 8 and 0 < len(calls) < len(steps), (len(calls), len(steps))
@@ -279,28 +287,15 @@ def test_rotating_the_features_equals_the_features_of_the_rotated_cage():
     np.testing.assert_allclose(turned, expected, atol=1e-12)
 
 
-def test_an_xyz_segmentation_run_records_its_input_and_matches_numpy(tmp_path):
+def test_an_xyz_segmentation_run_records_its_input_and_matches_numpy(tmp_path, monkeypatch):
     pytest.importorskip("torch")
-    from test_training import TINY, data_arguments, write_cache
-
-    from training import config, train
+    from training import config
 
     with pytest.raises(ValueError, match="--xyz-scale-jitter must lie in"):
         config.parse(["seg", "--seg-input", "xyz_hks", "--xyz-scale-jitter", "1.5"])
     with pytest.raises(SystemExit):
         config.parse(["seg", "--seg-input", "xyz"])
-    import os
-
-    os.environ.setdefault("CAGENET_MVC_BACKEND", "numpy")  # as test_training's cache fixture
-    data_dir, split = write_cache(tmp_path / "characters")
-    cache = {"data": data_dir, "split": split, "pre": tmp_path / "preprocess"}
-    work = tmp_path / "seg_xyz"
-    train.main(
-        ["seg", *data_arguments(cache), "--work-dir", str(work), "--seg-input", "xyz_hks",
-         "--train-eps", "0.02", "--test-eps", "0.02", "--posed-variants", "0", "--faces-per-step", "512",
-         "--epochs", "1", "--width", "16", *TINY]
-    )
-    metadata = json.loads((work / "seg.json").read_text())
+    work, metadata = tiny_xyz_seg_run(tmp_path, monkeypatch, "seg_xyz")
     assert metadata["input"]["vertex_features"] == list(SEG_INPUTS["xyz_hks"])
     assert metadata["architecture"]["trunk"]["in_features"] == 19
     assert metadata["training"]["hyper_parameters"]["seg_input"] == "xyz_hks"
