@@ -149,6 +149,51 @@ def test_hks_dropout_flattens_about_its_share_of_the_training_steps(tmp_path, mo
     assert len(steps) >= 8 and 0 < len(calls) < len(steps), (len(calls), len(steps))
 
 
+def test_flattened_positions_keep_the_hks_and_only_the_mean_of_each_position_column():
+    seg_task = pytest.importorskip("training.tasks.seg")
+    features = sphere_features("xyz_hks")
+    flat = seg_task.flatten_positions(features).numpy()
+    np.testing.assert_array_equal(flat[:, 3:], features[:, 3:].numpy())
+    means = features[:, :3].numpy().mean(axis=0)
+    np.testing.assert_allclose(flat[:, :3], np.broadcast_to(means, flat[:, :3].shape))
+    assert np.ptp(features[:, :3].numpy(), axis=0).min() > 0  # the positions did tell vertices apart
+
+
+def test_xyz_dropout_and_hks_dropout_share_one_draw_per_step(tmp_path, monkeypatch):
+    pytest.importorskip("torch")
+    from training import config
+    from training.tasks import seg as seg_task
+
+    with pytest.raises(ValueError, match="--xyz-dropout must lie in"):
+        config.parse(["seg", "--seg-input", "xyz_hks", "--xyz-dropout", "-0.1"])
+    with pytest.raises(ValueError, match="--seg-input hks does not have"):
+        config.parse(["seg", "--xyz-dropout", "0.5"])
+    with pytest.raises(ValueError, match="must stay below 1"):
+        config.parse(["seg", "--seg-input", "xyz_hks", "--hks-dropout", "0.5", "--xyz-dropout", "0.5"])
+    steps = []  # per step, the flattenings it made
+    for name in ("flatten_hks", "flatten_positions"):
+        flatten = getattr(seg_task, name)
+        monkeypatch.setattr(
+            seg_task, name, lambda features, f=flatten, n=name: steps[-1].append(n) or f(features)
+        )
+    step_loss_factory = seg_task.step_loss_factory
+
+    def recording_factory(*args, **kwargs):
+        step = step_loss_factory(*args, **kwargs)
+        return lambda *a, **k: steps.append([]) or step(*a, **k)
+
+    monkeypatch.setattr(seg_task, "step_loss_factory", recording_factory)
+    _, metadata = tiny_xyz_seg_run(
+        tmp_path, monkeypatch, "seg_both", "--hks-dropout", "0.4", "--xyz-dropout", "0.4", epochs=4
+    )
+    hyper = metadata["training"]["hyper_parameters"]
+    assert (hyper["hks_dropout"], hyper["xyz_dropout"]) == (0.4, 0.4)
+    assert len(steps) >= 8 and all(len(made) <= 1 for made in steps), steps
+    made = [name for step in steps for name in step]
+    # seeded: of 8 or more steps, some flatten the HKS, some the positions, some neither
+    assert 0 < made.count("flatten_hks") and 0 < made.count("flatten_positions") and len(made) < len(steps)
+
+
 def test_upright_positions_refuse_flat_cages_and_bad_shapes():
     vertices, faces = tall_sphere()
     mass = np.ones(len(vertices))

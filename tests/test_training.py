@@ -299,6 +299,7 @@ def test_config_fills_presets_derived_paths_and_keeps_explicit_values(tmp_path):
         "stylise_bulk",
         "primitive_variants",
         "hks_dropout",
+        "xyz_dropout",
     }
     assert skin.weight_decay == 0.0 and "weight_decay" not in skin.as_dict()  # skinning: plain Adam
     with pytest.raises(ValueError, match="--ship with --no-cage"):

@@ -445,6 +445,10 @@ class SegConfig(TrainConfig):
         With positions among the inputs, the probability that a training step sees every HKS column
         replaced by its mean over the cage (`training.tasks.seg.flatten_hks`), so that the net must
         label such steps from the positions alone (0: off; validation never).
+    xyz_dropout : float
+        The same for the positions: the probability that a step sees the three position columns replaced
+        by their means (`training.tasks.seg.flatten_positions`) and must label from the HKS alone. One
+        draw per step decides both dropouts, so hks_dropout + xyz_dropout must stay below 1.
     """
 
     TASK: ClassVar[str] = "seg"
@@ -484,6 +488,7 @@ class SegConfig(TrainConfig):
     stylise_bulk: bool = False
     primitive_variants: int = 0
     hks_dropout: float = 0.0
+    xyz_dropout: float = 0.0
 
     def __post_init__(self):
         super().__post_init__()
@@ -505,6 +510,18 @@ class SegConfig(TrainConfig):
         if self.hks_dropout and self.seg_input == "hks":
             raise ValueError(
                 "--hks-dropout leaves a step only the positions: pass --seg-input xyz_hks or xyz_aligned_hks"
+            )
+        if not 0.0 <= self.xyz_dropout < 1.0:
+            raise ValueError(f"--xyz-dropout must lie in [0, 1) (0: off), got {self.xyz_dropout}")
+        if self.xyz_dropout and self.seg_input == "hks":
+            raise ValueError(
+                "--xyz-dropout flattens the positions, which --seg-input hks does not have: pass "
+                "--seg-input xyz_hks or xyz_aligned_hks"
+            )
+        if self.hks_dropout + self.xyz_dropout >= 1.0:
+            raise ValueError(
+                f"--hks-dropout + --xyz-dropout must stay below 1 (one draw per step picks at most one), "
+                f"got {self.hks_dropout} + {self.xyz_dropout}"
             )
         if self.width < 0:
             raise ValueError(f"--width must be >= 1 (or 0 for the default), got {self.width}")
@@ -580,6 +597,13 @@ class SegConfig(TrainConfig):
             help="with positions among the inputs, the probability that a training step replaces every "
             "HKS column by its mean over the cage, so that the net learns to label from the positions "
             "too (default 0: off)",
+        )
+        parser.add_argument(
+            "--xyz-dropout",
+            type=float,
+            help="with positions among the inputs, the probability that a training step replaces the "
+            "positions by their mean over the cage, so that the net learns to label from the HKS too "
+            "(default 0: off; with --hks-dropout, the two shares must add up to less than 1)",
         )
 
 

@@ -80,6 +80,7 @@ NEUTRAL_OPTION_VALUES = {
     "stylise_bulk": False,
     "primitive_variants": 0,
     "hks_dropout": 0.0,
+    "xyz_dropout": 0.0,
 }
 
 

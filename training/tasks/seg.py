@@ -6,7 +6,8 @@ in the upright frame (z up, unit height, `cagenet_engine.network.upright_positio
 ("xyz_hks"), both from `cagenet_engine.network.segmentation_features` as at inference; with positions
 each training step rotates them about +Z by a random angle and scales them by a random factor in
 [1 - xyz_scale_jitter, 1 + xyz_scale_jitter], and with probability hks_dropout has its HKS flattened to
-their means over the cage (`flatten_hks`; validation: none of these). Cage-offset augmentation: each
+their means over the cage (`flatten_hks`), with probability xyz_dropout its positions (`flatten_positions`;
+one draw decides both, so no step loses both; validation: none of these). Cage-offset augmentation: each
 training mesh has cages at every `train_eps` offset (paper 0.005, 0.01, 0.015, 0.02) and one of them is
 drawn per mesh per epoch; validation uses `test_eps` (0.005). Each training character gives its rest pose plus
 `posed_variants` posed and wild-augmented copies.
@@ -124,16 +125,25 @@ def flatten_hks(features: torch.Tensor) -> torch.Tensor:
     return torch.cat([features[:, :n], hks.mean(dim=0, keepdim=True).expand_as(hks)], dim=1)
 
 
+def flatten_positions(features: torch.Tensor) -> torch.Tensor:
+    """(c, C_in) "xyz_hks" / "xyz_aligned_hks" features with the three position columns replaced by their
+    means over the cage: the HKS unchanged, so that only the intrinsic shape tells vertices apart."""
+    n = len(UPRIGHT_FEATURE_NAMES)
+    positions = features[:, :n]
+    return torch.cat([positions.mean(dim=0, keepdim=True).expand_as(positions), features[:, n:]], dim=1)
+
+
 def step_loss_factory(config: SegConfig, device: torch.device):
     """The per-sample training step: forward on the cage, P rows of the drawn faces, face cross-entropy.
 
     With positions among the inputs, a random rotation about +Z and scale (`rotate_upright`) per step,
-    and with probability `hks_dropout` the HKS flattened (`flatten_hks`).
+    and with probability `hks_dropout` the HKS flattened (`flatten_hks`), with probability `xyz_dropout`
+    the positions (`flatten_positions`): one uniform draw per step picks at most one of the two.
     """
     per_step = int(config.faces_per_step)
     label_smoothing = float(config.label_smoothing)
     seg_input, jitter = config.seg_input, float(config.xyz_scale_jitter)
-    hks_dropout = float(config.hks_dropout)
+    hks_dropout, xyz_dropout = float(config.hks_dropout), float(config.xyz_dropout)
 
     def step_loss(model, sample, rng):
         arrays, tensors = sample["arrays"], sample["tensors"]
@@ -152,8 +162,12 @@ def step_loss_factory(config: SegConfig, device: torch.device):
             signs = rng.choice([-1.0, 1.0], size=2) if aligned else (1.0, 1.0)
             features = rotate_upright(features, angle, scale, signs=signs)
             # drawn only when asked, so that runs without it draw what they drew before
-            if hks_dropout and rng.random() < hks_dropout:
-                features = flatten_hks(features)
+            if hks_dropout or xyz_dropout:
+                draw = rng.random()
+                if draw < hks_dropout:
+                    features = flatten_hks(features)
+                elif draw < hks_dropout + xyz_dropout:
+                    features = flatten_positions(features)
         cage_logits = model(sample["operators"], features)
         return segmentation_loss(
             mesh_logits(sample, rows, cage_logits),
