@@ -113,64 +113,26 @@ def test_aligned_training_steps_draw_the_signs_and_turn_little():
     assert seg_task.ALIGNED_TURN <= np.radians(30)
 
 
-def test_flattened_hks_keeps_the_positions_and_only_the_mean_of_each_hks_column():
+@pytest.mark.parametrize(
+    "name, own, other",
+    [("flatten_hks", slice(3, None), slice(0, 3)), ("flatten_positions", slice(0, 3), slice(3, None))],
+)
+def test_a_flattened_input_keeps_the_other_columns_and_only_the_mean_of_its_own(name, own, other):
     seg_task = pytest.importorskip("training.tasks.seg")
     features = sphere_features("xyz_hks")
-    flat = seg_task.flatten_hks(features).numpy()
-    np.testing.assert_array_equal(flat[:, :3], features[:, :3].numpy())
-    means = features[:, 3:].numpy().mean(axis=0)
-    np.testing.assert_allclose(flat[:, 3:], np.broadcast_to(means, flat[:, 3:].shape))
-    assert np.ptp(features[:, 3:].numpy(), axis=0).min() > 0  # the HKS did tell vertices apart
+    flat = getattr(seg_task, name)(features).numpy()
+    features = features.numpy()
+    np.testing.assert_array_equal(flat[:, other], features[:, other])
+    means = features[:, own].mean(axis=0)
+    np.testing.assert_allclose(flat[:, own], np.broadcast_to(means, flat[:, own].shape))
+    assert np.ptp(features[:, own], axis=0).min() > 0  # those columns did tell vertices apart
 
 
-def test_hks_dropout_flattens_about_its_share_of_the_training_steps(tmp_path, monkeypatch):
-    pytest.importorskip("torch")
-    from training import config
+def recorded_flattenings(monkeypatch):
+    """Per training step, the names of the flattenings it made (filled as `training.tasks.seg` steps run)."""
     from training.tasks import seg as seg_task
 
-    with pytest.raises(ValueError, match="--hks-dropout must lie in"):
-        config.parse(["seg", "--seg-input", "xyz_hks", "--hks-dropout", "1"])
-    with pytest.raises(ValueError, match="only the positions: pass --seg-input xyz_hks"):
-        config.parse(["seg", "--hks-dropout", "0.5"])
-    calls = []
-    flatten = seg_task.flatten_hks
-    monkeypatch.setattr(seg_task, "flatten_hks", lambda features: calls.append(1) or flatten(features))
     steps = []
-    step_loss_factory = seg_task.step_loss_factory
-
-    def counting_factory(*args, **kwargs):
-        step = step_loss_factory(*args, **kwargs)
-        return lambda *a, **k: steps.append(1) or step(*a, **k)
-
-    monkeypatch.setattr(seg_task, "step_loss_factory", counting_factory)
-    _, metadata = tiny_xyz_seg_run(tmp_path, monkeypatch, "seg_dropout", "--hks-dropout", "0.5", epochs=4)
-    assert metadata["training"]["hyper_parameters"]["hks_dropout"] == 0.5
-    # 8 steps, each flattened with probability 1/2 (seeded): some are, some are not
-    assert len(steps) >= 8 and 0 < len(calls) < len(steps), (len(calls), len(steps))
-
-
-def test_flattened_positions_keep_the_hks_and_only_the_mean_of_each_position_column():
-    seg_task = pytest.importorskip("training.tasks.seg")
-    features = sphere_features("xyz_hks")
-    flat = seg_task.flatten_positions(features).numpy()
-    np.testing.assert_array_equal(flat[:, 3:], features[:, 3:].numpy())
-    means = features[:, :3].numpy().mean(axis=0)
-    np.testing.assert_allclose(flat[:, :3], np.broadcast_to(means, flat[:, :3].shape))
-    assert np.ptp(features[:, :3].numpy(), axis=0).min() > 0  # the positions did tell vertices apart
-
-
-def test_xyz_dropout_and_hks_dropout_share_one_draw_per_step(tmp_path, monkeypatch):
-    pytest.importorskip("torch")
-    from training import config
-    from training.tasks import seg as seg_task
-
-    with pytest.raises(ValueError, match="--xyz-dropout must lie in"):
-        config.parse(["seg", "--seg-input", "xyz_hks", "--xyz-dropout", "-0.1"])
-    with pytest.raises(ValueError, match="--seg-input hks does not have"):
-        config.parse(["seg", "--xyz-dropout", "0.5"])
-    with pytest.raises(ValueError, match="must stay below 1"):
-        config.parse(["seg", "--seg-input", "xyz_hks", "--hks-dropout", "0.5", "--xyz-dropout", "0.5"])
-    steps = []  # per step, the flattenings it made
     for name in ("flatten_hks", "flatten_positions"):
         flatten = getattr(seg_task, name)
         monkeypatch.setattr(
@@ -183,6 +145,36 @@ def test_xyz_dropout_and_hks_dropout_share_one_draw_per_step(tmp_path, monkeypat
         return lambda *a, **k: steps.append([]) or step(*a, **k)
 
     monkeypatch.setattr(seg_task, "step_loss_factory", recording_factory)
+    return steps
+
+
+def test_hks_dropout_flattens_about_its_share_of_the_training_steps(tmp_path, monkeypatch):
+    pytest.importorskip("torch")
+    from training import config
+
+    with pytest.raises(ValueError, match="--hks-dropout must lie in"):
+        config.parse(["seg", "--seg-input", "xyz_hks", "--hks-dropout", "1"])
+    with pytest.raises(ValueError, match="only the positions: pass --seg-input xyz_hks"):
+        config.parse(["seg", "--hks-dropout", "0.5"])
+    steps = recorded_flattenings(monkeypatch)
+    _, metadata = tiny_xyz_seg_run(tmp_path, monkeypatch, "seg_dropout", "--hks-dropout", "0.5", epochs=4)
+    assert metadata["training"]["hyper_parameters"]["hks_dropout"] == 0.5
+    made = [name for step in steps for name in step]
+    # 8 steps, each flattened with probability 1/2 (seeded): some are, some are not
+    assert len(steps) >= 8 and 0 < len(made) < len(steps) and set(made) == {"flatten_hks"}, steps
+
+
+def test_xyz_dropout_and_hks_dropout_share_one_draw_per_step(tmp_path, monkeypatch):
+    pytest.importorskip("torch")
+    from training import config
+
+    with pytest.raises(ValueError, match="--xyz-dropout must lie in"):
+        config.parse(["seg", "--seg-input", "xyz_hks", "--xyz-dropout", "-0.1"])
+    with pytest.raises(ValueError, match="--seg-input hks does not have"):
+        config.parse(["seg", "--xyz-dropout", "0.5"])
+    with pytest.raises(ValueError, match="must stay below 1"):
+        config.parse(["seg", "--seg-input", "xyz_hks", "--hks-dropout", "0.5", "--xyz-dropout", "0.5"])
+    steps = recorded_flattenings(monkeypatch)
     _, metadata = tiny_xyz_seg_run(
         tmp_path, monkeypatch, "seg_both", "--hks-dropout", "0.4", "--xyz-dropout", "0.4", epochs=4
     )
