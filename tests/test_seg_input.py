@@ -148,14 +148,24 @@ def recorded_flattenings(monkeypatch):
     return steps
 
 
+@pytest.mark.parametrize(
+    "options, message",
+    [
+        (["--seg-input", "xyz_hks", "--hks-dropout", "1"], "--hks-dropout must lie in"),
+        (["--hks-dropout", "0.5"], "only the positions: pass --seg-input xyz_hks"),
+        (["--seg-input", "xyz_hks", "--xyz-dropout", "-0.1"], "--xyz-dropout must lie in"),
+        (["--xyz-dropout", "0.5"], "--seg-input hks does not have"),
+        (["--seg-input", "xyz_hks", "--hks-dropout", "0.5", "--xyz-dropout", "0.5"], "must stay below 1"),
+    ],
+)
+def test_dropout_options_out_of_range_or_without_positions_are_refused(options, message):
+    config = pytest.importorskip("training.config")
+    with pytest.raises(ValueError, match=message):
+        config.parse(["seg", *options])
+
+
 def test_hks_dropout_flattens_about_its_share_of_the_training_steps(tmp_path, monkeypatch):
     pytest.importorskip("torch")
-    from training import config
-
-    with pytest.raises(ValueError, match="--hks-dropout must lie in"):
-        config.parse(["seg", "--seg-input", "xyz_hks", "--hks-dropout", "1"])
-    with pytest.raises(ValueError, match="only the positions: pass --seg-input xyz_hks"):
-        config.parse(["seg", "--hks-dropout", "0.5"])
     steps = recorded_flattenings(monkeypatch)
     _, metadata = tiny_xyz_seg_run(tmp_path, monkeypatch, "seg_dropout", "--hks-dropout", "0.5", epochs=4)
     assert metadata["training"]["hyper_parameters"]["hks_dropout"] == 0.5
@@ -166,14 +176,6 @@ def test_hks_dropout_flattens_about_its_share_of_the_training_steps(tmp_path, mo
 
 def test_xyz_dropout_and_hks_dropout_share_one_draw_per_step(tmp_path, monkeypatch):
     pytest.importorskip("torch")
-    from training import config
-
-    with pytest.raises(ValueError, match="--xyz-dropout must lie in"):
-        config.parse(["seg", "--seg-input", "xyz_hks", "--xyz-dropout", "-0.1"])
-    with pytest.raises(ValueError, match="--seg-input hks does not have"):
-        config.parse(["seg", "--xyz-dropout", "0.5"])
-    with pytest.raises(ValueError, match="must stay below 1"):
-        config.parse(["seg", "--seg-input", "xyz_hks", "--hks-dropout", "0.5", "--xyz-dropout", "0.5"])
     steps = recorded_flattenings(monkeypatch)
     _, metadata = tiny_xyz_seg_run(
         tmp_path, monkeypatch, "seg_both", "--hks-dropout", "0.4", "--xyz-dropout", "0.4", epochs=4

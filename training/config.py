@@ -505,19 +505,15 @@ class SegConfig(TrainConfig):
             raise ValueError(f"--seg-input must be one of {', '.join(SEG_INPUTS)}, got {self.seg_input!r}")
         if not 0.0 <= self.xyz_scale_jitter < 1.0:
             raise ValueError(f"--xyz-scale-jitter must lie in [0, 1) (0: off), got {self.xyz_scale_jitter}")
-        if not 0.0 <= self.hks_dropout < 1.0:
-            raise ValueError(f"--hks-dropout must lie in [0, 1) (0: off), got {self.hks_dropout}")
-        if self.hks_dropout and self.seg_input == "hks":
-            raise ValueError(
-                "--hks-dropout leaves a step only the positions: pass --seg-input xyz_hks or xyz_aligned_hks"
-            )
-        if not 0.0 <= self.xyz_dropout < 1.0:
-            raise ValueError(f"--xyz-dropout must lie in [0, 1) (0: off), got {self.xyz_dropout}")
-        if self.xyz_dropout and self.seg_input == "hks":
-            raise ValueError(
-                "--xyz-dropout flattens the positions, which --seg-input hks does not have: pass "
-                "--seg-input xyz_hks or xyz_aligned_hks"
-            )
+        for option, share, effect in (
+            ("--hks-dropout", self.hks_dropout, "leaves a step only the positions"),
+            ("--xyz-dropout", self.xyz_dropout,
+             "flattens the positions, which --seg-input hks does not have"),
+        ):
+            if not 0.0 <= share < 1.0:
+                raise ValueError(f"{option} must lie in [0, 1) (0: off), got {share}")
+            if share and self.seg_input == "hks":
+                raise ValueError(f"{option} {effect}: pass --seg-input xyz_hks or xyz_aligned_hks")
         if self.hks_dropout + self.xyz_dropout >= 1.0:
             raise ValueError(
                 f"--hks-dropout + --xyz-dropout must stay below 1 (one draw per step picks at most one), "

@@ -116,21 +116,24 @@ def rotate_upright(
     return torch.cat([features[:, :n] @ rotation.T, features[:, n:]], dim=1)
 
 
+def _flattened(features: torch.Tensor, columns: slice) -> torch.Tensor:
+    """`features` with each of `columns` replaced by its mean over the cage (the rest unchanged)."""
+    flat = features.clone()
+    flat[:, columns] = features[:, columns].mean(dim=0, keepdim=True)
+    return flat
+
+
 def flatten_hks(features: torch.Tensor) -> torch.Tensor:
     """(c, C_in) "xyz_hks" / "xyz_aligned_hks" features with every HKS column (those after the positions)
     replaced by its mean over the cage: the positions unchanged, nothing left that tells one vertex from
     another but where it is."""
-    n = len(UPRIGHT_FEATURE_NAMES)
-    hks = features[:, n:]
-    return torch.cat([features[:, :n], hks.mean(dim=0, keepdim=True).expand_as(hks)], dim=1)
+    return _flattened(features, slice(len(UPRIGHT_FEATURE_NAMES), None))
 
 
 def flatten_positions(features: torch.Tensor) -> torch.Tensor:
     """(c, C_in) "xyz_hks" / "xyz_aligned_hks" features with the three position columns replaced by their
     means over the cage: the HKS unchanged, so that only the intrinsic shape tells vertices apart."""
-    n = len(UPRIGHT_FEATURE_NAMES)
-    positions = features[:, :n]
-    return torch.cat([positions.mean(dim=0, keepdim=True).expand_as(positions), features[:, n:]], dim=1)
+    return _flattened(features, slice(0, len(UPRIGHT_FEATURE_NAMES)))
 
 
 def step_loss_factory(config: SegConfig, device: torch.device):
