@@ -427,7 +427,10 @@ def test_preprocessing_is_cached_and_carries_the_ground_truth(cache):
         assert (partners >= 0).mean() > 0.5  # the figure is left-right symmetric
         assert sample["pair_features"].shape[:2] == (records[0]["cage_vertices"], 11)
     mvc = np.load(records[0]["mvc_path"])
-    np.testing.assert_allclose(mvc.sum(axis=1), 1.0, atol=1e-5)
+    assert mvc.dtype == preprocess.MVC_DTYPE == np.float16  # half the disk of float32 rows
+    np.testing.assert_allclose(mvc.sum(axis=1), 1.0, atol=2e-3)  # float16 rounding, summed over a row
+    read = dataset.rows_to_tensor(np.load(records[0]["mvc_path"], mmap_mode="r"), np.arange(3), "cpu")
+    assert read.dtype == torch.float32 and torch.equal(read, torch.from_numpy(mvc[:3].astype(np.float32)))
 
 
 def tiny_seg_options():
@@ -1257,3 +1260,26 @@ def test_a_heat_prior_run_keeps_heat_rows_starts_at_bone_heat_and_exports_a_matc
     untrained = skin.predict(skin.build_model(config), samples[0])
     expected = (heat + HEAT_PRIOR_FLOOR) / (1.0 + heat.shape[1] * HEAT_PRIOR_FLOOR)
     np.testing.assert_allclose(untrained, expected, atol=1e-5)
+
+
+def test_mvc_float16_converts_a_cache_in_place_and_leaves_what_float16_cannot_hold(tmp_path, monkeypatch):
+    import importlib
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "scripts"))
+    mvc_float16 = importlib.import_module("mvc_float16")
+    samples = tmp_path / "samples"
+    samples.mkdir()
+    rows = np.random.default_rng(0).dirichlet(np.ones(50), size=20).astype(np.float32)
+    np.save(samples / "seg_a.mvc.npy", rows)
+    np.save(samples / "seg_b.mvc.npy", np.full((2, 3), 1e5, np.float32))  # beyond float16's 65504
+    (samples / "seg_c.mvc.npy.partial.npy").write_bytes(b"an interrupted run's leftover")
+    total = mvc_float16.main([str(tmp_path)])
+    assert (total["files"], total["converted"], total["left"]) == (2, 1, 1)
+    converted = np.load(samples / "seg_a.mvc.npy")
+    assert converted.dtype == np.float16 and total["bytes_after"] < total["bytes_before"]
+    np.testing.assert_allclose(converted.astype(np.float32), rows, rtol=1e-3, atol=1e-7)
+    assert np.load(samples / "seg_b.mvc.npy").dtype == np.float32
+    assert not list(samples.glob("*.partial.npy"))
+    assert mvc_float16.main([str(tmp_path)])["converted"] == 0  # a rerun has nothing left to do
+    with pytest.raises(SystemExit):
+        mvc_float16.main([str(tmp_path / "nowhere")])
