@@ -1262,6 +1262,13 @@ def test_a_heat_prior_run_keeps_heat_rows_starts_at_bone_heat_and_exports_a_matc
     np.testing.assert_allclose(untrained, expected, atol=1e-5)
 
 
+def test_stored_mvc_rows_are_float16_unless_a_value_is_beyond_its_range():
+    rows = np.array([[0.25, 0.75], [1.5, -0.5]])
+    assert preprocess.stored_mvc_rows(rows).dtype == np.float16
+    np.testing.assert_array_equal(preprocess.stored_mvc_rows(rows), rows)  # exact in float16
+    assert preprocess.stored_mvc_rows(np.array([[7e4, -69999.0]])).dtype == np.float32
+
+
 def test_mvc_float16_converts_a_cache_in_place_and_leaves_what_float16_cannot_hold(tmp_path, monkeypatch):
     import importlib
 

@@ -459,7 +459,7 @@ def preprocess_character(character_path: Path, options: PreprocessOptions, cache
             arrays["rows"] = rows
             stage.lap("features")
             if not on_mesh:
-                mvc = CageBinding(mesh.vertices, cage_vertices, cage_faces).matrix(rows).astype(MVC_DTYPE)
+                mvc = stored_mvc_rows(CageBinding(mesh.vertices, cage_vertices, cage_faces).matrix(rows))
             stage.lap("mvc")
             record = {
                 "character": name,
@@ -493,6 +493,14 @@ def preprocess_character(character_path: Path, options: PreprocessOptions, cache
                 record = {**record, "heat_path": _ensure_heat(sample_path, variant, character, bones, rows)}
             records.append(record)
     return records
+
+
+def stored_mvc_rows(rows: np.ndarray) -> np.ndarray:
+    """(r, c) MVC rows as the cache stores them: `MVC_DTYPE`, or float32 where a value lies beyond its
+    range (none of this machine's cache does: |P| <= 0.93; an inf would poison every step that drew it)."""
+    if np.abs(rows).max(initial=0.0) <= np.finfo(MVC_DTYPE).max:
+        return rows.astype(MVC_DTYPE)
+    return rows.astype(np.float32)
 
 
 class _StageClock:
