@@ -15,27 +15,27 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
 
-FLOAT16_MAX = float(np.finfo(np.float16).max)
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from training.preprocess import MVC_DTYPE, stored_mvc_rows  # noqa: E402
 
 
 def convert(path: Path) -> tuple[int, int, str]:
-    """(bytes before, bytes after, what happened) for one ``.mvc.npy`` file."""
+    """(bytes before, bytes after, what happened) for one ``.mvc.npy`` file: stored as preprocessing
+    stores new rows (`stored_mvc_rows`), written only where that is MVC_DTYPE."""
     before = path.stat().st_size
-    rows = np.load(path, mmap_mode="r")
-    if rows.dtype == np.float16:
+    if np.load(path, mmap_mode="r").dtype == MVC_DTYPE:
         return before, before, "float16 already"
-    if not np.issubdtype(rows.dtype, np.floating):
-        return before, before, f"left as it is ({rows.dtype}, not floating point)"
-    largest = float(np.abs(rows).max()) if rows.size else 0.0
-    if not np.isfinite(largest) or largest > FLOAT16_MAX:
-        return before, before, f"left as it is (|P| up to {largest:g}, beyond float16)"
+    stored = stored_mvc_rows(np.load(path))
+    if stored.dtype != MVC_DTYPE:
+        return before, before, "left as it is (values beyond float16's range)"
     partial = path.with_name(path.name + ".partial.npy")
-    np.save(partial, np.asarray(rows, dtype=np.float16))
-    del rows
+    np.save(partial, stored)
     os.replace(partial, path)
     return before, path.stat().st_size, "converted"
 
