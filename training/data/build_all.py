@@ -11,8 +11,9 @@ One command for the whole data set, from a fresh clone (after `bash scripts/setu
 2. every source in `training.data.sources`: generated dressed humans from the PyPI package `anny`,
    0 A.D. units and SuperTuxKart characters from their Debian packages (`apt-get download` into
    `--downloads`, default out/sources). `OPT_IN` sources (`anny_young`: young anny bodies, measured not
-   to help the segmentation net, docs/TRAINING.md) are built only when `--only` names them, so the
-   default cache, and the split drawn from it, stay the ones the shipped checkpoints were trained on.
+   to help the segmentation net; `cube`: five characters of Sauerbraten and Red Eclipse, two of them
+   robots, docs/TRAINING.md) are built only when `--only` names them, so the default cache, and the
+   split drawn from it, stay the ones the shipped checkpoints were trained on.
 
 Everything is resumable: a character whose cache file exists is not rebuilt, and a download that is on
 disk is not fetched again, so an interrupted run continues where it stopped. The same `--seed` gives the
@@ -32,8 +33,8 @@ from pathlib import Path
 from training.data.build import DATA_ENV, INDEX_NAME, build_cache, default_data_dir, load_index
 
 # module name under training.data.sources, in build order (cheapest first)
-SOURCE_MODULES = ("minetest", "supertuxkart", "zero_ad", "anny", "anny_young")
-OPT_IN = ("anny_young",)  # built only when --only names them (module docstring)
+SOURCE_MODULES = ("minetest", "cube", "supertuxkart", "zero_ad", "anny", "anny_young")
+OPT_IN = ("anny_young", "cube")  # built only when --only names them (module docstring)
 
 
 def merge_entries(cache_dir, entries):
@@ -94,7 +95,7 @@ def main(argv=None):
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--limit", type=int, help="build at most this many characters per source")
     parser.add_argument(
-        "--only", help="comma-separated sources to build: shared, minetest, stk, 0ad, anny, anny_young"
+        "--only", help="comma-separated sources to build: shared, minetest, cube, stk, 0ad, anny, anny_young"
     )
     parser.add_argument("--split", help="write the split to this path afterwards (training/split.json)")
     args = parser.parse_args(argv)

@@ -53,6 +53,8 @@ FAMILY_MERGES = {
 HARD_SURFACE = (
     "godot_demo_projects/platformer/player_robot.glb",
     "quaternius_fbx/Animated_Robot_Oct_2018/Robot.fbx",
+    "cube/redeclipse_drone",
+    "cube/snoutx10k",
 )
 
 
