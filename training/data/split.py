@@ -68,8 +68,8 @@ def family_of(relative_path, deform_bone_names):
 
 def character_source(entry):
     """The training source of a character, from its character-cache index entry: the entry's "source"
-    (every builder of `training.data.sources` sets it: "anny", "0ad", "stk", "minetest"), else "shared"
-    (the shared character folder's entries carry none).
+    (every builder of `training.data.sources` sets it: "anny", "0ad", "stk", "minetest", "cube"), else
+    "shared" (the shared character folder's entries carry none).
 
     The one meaning of a character's source in training: the split draws new families into validation
     source by source, an epoch's shares are per source (`training.dataset.stratum_shares`,

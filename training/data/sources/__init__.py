@@ -1,7 +1,7 @@
 """Training sources beyond the shared character folder, each into the one character cache format.
 
-Every source is a module here (`anny`, `zero_ad`, `supertuxkart`, `minetest`) with the same interface,
-so `python -m training.data.build_all` can fetch and build all of them the same way:
+Every source is a module here (`anny`, `zero_ad`, `supertuxkart`, `minetest`, `cube`) with the same
+interface, so `python -m training.data.build_all` can fetch and build all of them the same way:
 
     SOURCE : str               id prefix of the source's characters ("anny", "0ad", "stk", ...)
     LICENCE : str              licence of what the characters are made from (SPDX-like: "CC0-1.0")
