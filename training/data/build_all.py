@@ -12,8 +12,9 @@ One command for the whole data set, from a fresh clone (after `bash scripts/setu
    0 A.D. units and SuperTuxKart characters from their Debian packages (`apt-get download` into
    `--downloads`, default out/sources). `OPT_IN` sources (`anny_young`: young anny bodies, measured not
    to help the segmentation net; `cube`: five characters of Sauerbraten and Red Eclipse, two of them
-   robots, docs/TRAINING.md) are built only when `--only` names them, so the default cache, and the
-   split drawn from it, stay the ones the shipped checkpoints were trained on.
+   robots, measured not to help it either, docs/TRAINING.md) are built only when `--only` names them,
+   so the default cache, and the split drawn from it, stay the ones the shipped checkpoints were
+   trained on.
 
 Everything is resumable: a character whose cache file exists is not rebuilt, and a download that is on
 disk is not fetched again, so an interrupted run continues where it stopped. The same `--seed` gives the
