@@ -94,9 +94,10 @@ def test_opt_in_sources_are_built_only_when_named(tmp_path, monkeypatch):
     monkeypatch.setattr(importlib, "import_module", fake)
     missing = tmp_path / "no_shared_folder"
     for only, expected in ((None, ["stk", "0ad", "anny"]), (["anny_young"], ["anny_young"]),
-                           (["anny", "anny_young"], ["anny", "anny_young"])):
+                           (["anny", "anny_young"], ["anny", "anny_young"]), (["cube"], ["cube"]),
+                           (["cube", "stk"], ["cube", "stk"])):
         built.clear()
         module.build_all(tmp_path / "cache", data_dir=missing, downloads=tmp_path / "dl", only=only,
                          log=lambda message: None)
         assert built == expected, only
-    assert module.OPT_IN == ("anny_young",) and set(module.OPT_IN) <= set(module.SOURCE_MODULES)
+    assert module.OPT_IN == ("anny_young", "cube") and set(module.OPT_IN) <= set(module.SOURCE_MODULES)
