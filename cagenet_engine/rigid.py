@@ -7,10 +7,14 @@ pieces a modeller made; a soup whose copies of a vertex have drifted apart is we
 it, `weld.weld_for_heat`), judges a piece rigid when its predicted weight mass is concentrated on one
 bone, and gives every vertex of a rigid piece that bone alone.
 
-How a piece is judged: it is rigid when it is small (its bounding box's longest side at most
-RIGID_EXTENT of the mesh's: a helmet, a buckle, an eye, a short haircut, too small to bend) or when the
-bone that carries most of its predicted weight carries at least RIGID_SHARE of it (`dominant_share`,
-area-weighted: a robot's forearm plate, a sheath, a spear). A body, a shirt, trousers or long hair are
+How a piece is judged: it is rigid when the bone that carries most of its predicted weight carries at
+least RIGID_SHARE of it (`dominant_share`, area-weighted: a robot's forearm plate, a sheath, a spear), or
+when it is small (its bounding box's longest side at most RIGID_EXTENT of the mesh's: a helmet, a buckle,
+a short haircut, too small to bend) and its dominant bone carries at least RIGID_SMALL_SHARE, or when it
+is tiny (at most RIGID_TINY_EXTENT: an eye, a tooth) whatever its share. A hand of one piece is small
+but holds the finger joints: bone heat spreads it over them (a share near 1/3 on Red Eclipse's drone),
+and made rigid on one finger bone it cost the drone L1 0.534 -> 0.762; a small piece needs a share of
+0.4 since 2026-12-25 (docs/RESULTS.md "Rigid parts"). A body, a shirt, trousers or long hair are
 large and share their weight between the bones of the joints they span. Two guards: pieces of fewer than
 RIGID_MIN_FACES faces are left as they are (stray fragments, none of them a part a modeller made), and so
 is a piece covering more than RIGID_MAX_AREA of the surface (a body, even one mostly on its root bone).
@@ -46,8 +50,11 @@ from .weld import WELD_FRACTION as EXACT_WELD_FRACTION
 # A piece whose dominant bone carries at least this share of its (area-weighted) weight is rigid.
 RIGID_SHARE = 0.7
 # A piece whose bounding box's longest side is at most this share of the mesh's is small (a helmet, a
-# buckle, an eye, a short haircut) and rigid whatever its share: it is too small to bend.
+# buckle, a short haircut) and rigid when its dominant bone carries at least RIGID_SMALL_SHARE.
 RIGID_EXTENT = 0.15
+RIGID_SMALL_SHARE = 0.4
+# A piece at most this share of the mesh's longest side is tiny (an eye, a tooth): rigid whatever its share.
+RIGID_TINY_EXTENT = 0.05
 # Pieces with fewer faces are never made rigid (unwelded soup triangles, stray fragments).
 RIGID_MIN_FACES = 8
 # A piece covering more than this share of the mesh's surface is a body, never a rigid part.
@@ -194,6 +201,8 @@ def rigid_part_weights(
     min_faces: int = RIGID_MIN_FACES,
     max_area: float = RIGID_MAX_AREA,
     extent: float = RIGID_EXTENT,
+    small_share: float = RIGID_SMALL_SHARE,
+    tiny_extent: float = RIGID_TINY_EXTENT,
     weld=None,
     return_pieces: bool = False,
 ):
@@ -211,8 +220,12 @@ def rigid_part_weights(
     max_area : float in (0, 1]
         Pieces covering more than this share of the mesh's surface area are left as they are.
     extent : float in [0, 1]
-        Pieces whose bounding box's longest side is at most this share of the mesh's are rigid whatever
-        their dominant share (0: only the share decides).
+        Pieces whose bounding box's longest side is at most this share of the mesh's are rigid when their
+        dominant share is at least `small_share` (0: only the share decides).
+    small_share : float in [0, 1]
+        The dominant share a small piece needs (0: every small piece is rigid).
+    tiny_extent : float in [0, 1]
+        Pieces at most this share of the mesh's size are rigid whatever their share (0: none).
     weld : tuple, optional
         What `weld_for_heat` returned for this mesh, to reuse a weld already made (see `mesh_pieces`).
     return_pieces : bool
@@ -226,6 +239,8 @@ def rigid_part_weights(
     _check_fraction("share", share, zero_allowed=False)
     _check_fraction("max_area", max_area, zero_allowed=False)
     _check_fraction("extent", extent, zero_allowed=True)
+    _check_fraction("small_share", small_share, zero_allowed=True)
+    _check_fraction("tiny_extent", tiny_extent, zero_allowed=True)
     if isinstance(min_faces, bool) or not isinstance(min_faces, (int, np.integer)) or min_faces < 1:
         raise ValueError(f"min_faces must be an int >= 1, got {min_faces!r}")
     V, F = validate_mesh(vertices, faces, name="mesh")
@@ -243,7 +258,8 @@ def rigid_part_weights(
     face_count = np.bincount(pieces[F[:, 0]], minlength=n_pieces) if len(F) else np.zeros(n_pieces, int)
     extents = _piece_extents(V, pieces, n_pieces)
     eligible = (face_count >= min_faces) & (area_share <= max_area)
-    rigid = eligible & ((piece_share >= share) | (extents <= extent))
+    small = (extents <= extent) & ((piece_share >= small_share) | (extents <= tiny_extent))
+    rigid = eligible & ((piece_share >= share) | small)
     out = W.astype(np.float32)
     on_rigid = rigid[pieces]
     out[on_rigid] = 0.0

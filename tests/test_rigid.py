@@ -71,14 +71,23 @@ def test_a_prop_mostly_on_one_bone_follows_it_alone_and_the_body_keeps_its_weigh
     np.testing.assert_allclose(out[~on_prop], W[~on_prop], rtol=1e-6)
     assert info["rigid"].tolist() == [False, True]
     # Judged by share alone (extent 0), a prop spread over its bones stays smooth, and a share threshold
-    # above 0.7 leaves the 70% prop alone too; judged by size, the small prop is rigid whatever its share.
+    # above 0.7 leaves the 70% prop alone too; judged by size, the small prop is rigid once its dominant
+    # bone carries the small-piece share (0.45 here), not when its weight is spread evenly (a hand
+    # holding its finger joints), unless the small-piece share is 0.
     spread = W.copy()
-    spread[on_prop] = [0.4, 0.35, 0.25]
+    spread[on_prop] = [0.45, 0.35, 0.2]
     np.testing.assert_allclose(rigid_part_weights(V, F, spread, extent=0.0), spread, rtol=1e-6)
     np.testing.assert_allclose(rigid_part_weights(V, F, W, share=0.8, extent=0.0), W, rtol=1e-6)
     _, info = rigid_part_weights(V, F, spread, return_pieces=True)
     assert info["extent"][1] == pytest.approx(0.3 / np.ptp(V, axis=0).max())
+    assert 0.05 < info["extent"][1] < 0.15  # small, not tiny
     assert info["rigid"].tolist() == [False, True] and info["bone"][1] == 0
+    even = W.copy()
+    even[on_prop] = [0.34, 0.33, 0.33]
+    np.testing.assert_allclose(rigid_part_weights(V, F, even), even, rtol=1e-6)
+    for option in ({"small_share": 0.0}, {"tiny_extent": 0.15}):  # a tiny piece (an eye): any share
+        _, info = rigid_part_weights(V, F, even, return_pieces=True, **option)
+        assert info["rigid"].tolist() == [False, True]
     # Allowing pieces of any size makes the concentrated body rigid as well.
     assert rigid_part_weights(V, F, W, max_area=1.0, return_pieces=True)[1]["rigid"].all()
 
@@ -105,6 +114,8 @@ def test_pieces_with_few_faces_are_left_alone():
         ("min_faces", 2.5),
         ("max_area", 0.0),
         ("extent", -0.1),
+        ("small_share", 1.2),
+        ("tiny_extent", -0.01),
     ],
 )
 def test_bad_options_are_refused(option, value):
