@@ -18,6 +18,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 from training.data.character import LOADER_VERSION, source_hash
 
 SUFFIXES = (".fbx", ".glb", ".gltf")
@@ -192,3 +194,50 @@ def main(argv=None):
 
 if __name__ == "__main__":
     main()
+
+
+def failed_entry(entry, reason):
+    """The index entry (`training.data.sources`) of a character that could not be built: `entry` with
+    status "failed", no cache file or family, not humanoid, and `reason`."""
+    return {**entry, "status": "failed", "cache_file": None, "family": None, "humanoid": False,
+            "reason": reason}
+
+
+def unique_names(names):
+    """Names made unique by appending .001, .002 to repeats (Blender's rule)."""
+    seen, result = {}, []
+    for name in names:
+        count = seen.get(name, 0)
+        seen[name] = count + 1
+        result.append(name if count == 0 else f"{name}.{count:03d}")
+    return result
+
+
+def normalised_weights(vertices, raw, *, empty_message):
+    """(weights (n,B) rows summing to 1, had_weight (n,) bool, notes list of str) from raw per-vertex
+    weights (n,B) as a file stores them: negative weights dropped, rows renormalised, a vertex without
+    any weight copies the row of the nearest weighted vertex. ValueError(`empty_message`) when no vertex
+    has weight."""
+    from scipy.spatial import cKDTree
+
+    raw = np.asarray(raw, dtype=np.float64)
+    notes = []
+    if (raw < 0).any():
+        notes.append(f"{int((raw < 0).sum())} negative weights dropped")
+        raw = np.maximum(raw, 0.0)
+    sums = raw.sum(axis=1)
+    had_weight = sums > 0
+    if not had_weight.any():
+        raise ValueError(empty_message)
+    off = had_weight & (np.abs(sums - 1) > 1e-3)
+    if off.any():
+        notes.append(f"raw weight sums {sums[had_weight].min():.3g}-{sums.max():.3g} "
+                     f"({off.mean():.1%} of vertices off 1), renormalised")
+    weights = raw.copy()
+    missing = np.flatnonzero(~had_weight)
+    if len(missing):
+        donors = np.flatnonzero(had_weight)
+        _, nearest = cKDTree(np.asarray(vertices)[donors]).query(np.asarray(vertices)[missing])
+        weights[missing] = raw[donors[nearest]]
+    weights /= weights.sum(axis=1, keepdims=True)
+    return weights, had_weight, notes

@@ -26,13 +26,12 @@ actors CC-BY-SA-3.0+ (the Red Eclipse Team).
 import shutil
 import subprocess
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
-from training.data.build import summary
+from training.data.build import failed_entry, normalised_weights, summary, unique_names
 from training.data.character import (
     derive_tails,
     load_character,
@@ -42,7 +41,7 @@ from training.data.character import (
     unit_box_character,
 )
 from training.data.iqm import IQMFormatError, global_matrices, read_iqm
-from training.data.md5 import MD5FormatError, read_md5anim, read_md5mesh
+from training.data.md5 import MD5FormatError, MD5Mesh, read_md5anim, read_md5mesh
 from training.data.seglabels import character_labels
 
 SOURCE = "cube"
@@ -95,20 +94,12 @@ ATTRIBUTION = "; ".join(dict.fromkeys(c.attribution for c in CHARACTERS.values()
 
 
 @dataclass
-class SkinnedModel:
-    """What both readers give this module: positions (n,3), triangles (m,3) int64, vertex_mesh (n,)
-    int64 with mesh_names, raw weights (n,J), joint_names, joint_parents (J,), bind (J,4,4) global
-    joint matrices, and actions: list of (name, (F,J,4,4) global joint matrices)."""
+class SkinnedModel(MD5Mesh):
+    """What both readers give this module: an `MD5Mesh`'s fields (positions, triangles, vertex_mesh,
+    mesh_names, raw weights (n,J), joint names and parents, bind (J,4,4) global joint matrices), read
+    from either format, and actions: list of (name, (F,J,4,4) global joint matrices)."""
 
-    positions: np.ndarray
-    triangles: np.ndarray
-    vertex_mesh: np.ndarray
-    mesh_names: list
-    weights: np.ndarray
-    joint_names: list
-    joint_parents: np.ndarray
-    bind: np.ndarray
-    actions: list
+    actions: list = field(default_factory=list)
 
 
 def fetch(downloads, log=print):
@@ -212,21 +203,9 @@ def model_character(model, *, source, sha256, notes=(), max_actions=MAX_ACTIONS,
     """A `Character` (unit box) from a `SkinnedModel` (see the module docstring)."""
     started = time.perf_counter() if started is None else started
     notes = list(notes)
-    raw = np.maximum(np.asarray(model.weights, dtype=np.float64), 0.0)
-    sums = raw.sum(axis=1)
-    had_weight = sums > 0
-    if not had_weight.any():
-        raise ValueError(f"{source}: no vertex carries weight on any joint")
-    off = had_weight & (np.abs(sums - 1) > 1e-3)
-    if off.any():
-        notes.append(f"raw weight sums {sums[had_weight].min():.3g}-{sums.max():.3g}, renormalised")
-    weights = raw.copy()
-    missing = np.flatnonzero(~had_weight)
-    if len(missing):
-        donors = np.flatnonzero(had_weight)
-        _, nearest = cKDTree(model.positions[donors]).query(model.positions[missing])
-        weights[missing] = raw[donors[nearest]]
-    weights /= weights.sum(axis=1, keepdims=True)
+    weights, had_weight, weight_notes = normalised_weights(
+        model.positions, model.weights, empty_message=f"{source}: no vertex carries weight on any joint")
+    notes += weight_notes
 
     faces = np.asarray(model.triangles, dtype=np.int64)
     used = np.unique(faces)
@@ -265,7 +244,7 @@ def model_character(model, *, source, sha256, notes=(), max_actions=MAX_ACTIONS,
         part_rigid_bone=np.full(len(model.mesh_names), -1, dtype=np.int64),
         weights=weights,
         unweighted=~had_weight,
-        bone_names=_unique(model.joint_names),
+        bone_names=unique_names(model.joint_names),
         heads=heads,
         tails=tails,
         tails_imported=tails_imported,
@@ -312,7 +291,7 @@ def build(root, cache_dir, *, seed=0, limit=None, log=print):
                  "attribution": spec.attribution}
         model_path = root / spec.package / PACKAGE_DATA[spec.package] / spec.model
         if not model_path.is_file():
-            entries.append(_failed(entry, f"{model_path} is missing: run fetch first"))
+            entries.append(failed_entry(entry, f"{model_path} is missing: run fetch first"))
             log(f"[{number}] {character_id}: failed (model file missing)")
             continue
         sha256 = source_hash(model_path)
@@ -325,7 +304,7 @@ def build(root, cache_dir, *, seed=0, limit=None, log=print):
                 state = "built"
                 save_character(character, cache_dir / cache_file)
         except (ValueError, IQMFormatError, MD5FormatError) as error:
-            entries.append(_failed(entry, str(error)))
+            entries.append(failed_entry(entry, str(error)))
             log(f"[{number}] {character_id}: failed: {error}")
             continue
         entries.append({
@@ -336,19 +315,3 @@ def build(root, cache_dir, *, seed=0, limit=None, log=print):
         log(f"[{number}] {character_id}: {state} ({character.n_vertices} vertices, "
             f"{character.n_bones} bones, {character.n_frames} frames)")
     return entries
-
-
-def _failed(entry, reason):
-    """Index entry of a character that could not be built."""
-    return {**entry, "status": "failed", "cache_file": None, "family": None, "humanoid": False,
-            "reason": reason}
-
-
-def _unique(names):
-    """Names made unique by appending .001, .002 to repeats (Blender's rule)."""
-    seen, result = {}, []
-    for name in names:
-        count = seen.get(name, 0)
-        seen[name] = count + 1
-        result.append(name if count == 0 else f"{name}.{count:03d}")
-    return result

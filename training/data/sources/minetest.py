@@ -32,10 +32,16 @@ import time
 from pathlib import Path, PurePosixPath
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from training.data.b3d import read_b3d
-from training.data.build import DATA_ENV, default_data_dir, summary
+from training.data.build import (
+    DATA_ENV,
+    default_data_dir,
+    failed_entry,
+    normalised_weights,
+    summary,
+    unique_names,
+)
 from training.data.character import (
     derive_tails,
     load_character,
@@ -131,24 +137,11 @@ def load_b3d_character(path, *, relative_path=None, frames=FRAMES):
     raw = np.zeros((n_vertices, n_bones))
     for column, node in enumerate(bones):
         np.add.at(raw[:, column], scene.nodes[node].bone_vertices, scene.nodes[node].bone_weights)
-    notes = []
-    if (raw < 0).any():
-        notes.append(f"{int((raw < 0).sum())} negative weights dropped")
-        raw = np.maximum(raw, 0.0)
-    sums = raw.sum(axis=1)
-    had_weight = sums > 0
-    if not had_weight.any():
-        raise ValueError(f"{path}: its BONE chunks give no vertex a positive weight")
-    off = had_weight & (np.abs(sums - 1) > 1e-3)
-    if off.any():
-        notes.append(f"raw weight sums {sums[had_weight].min():.3g}-{sums.max():.3g} "
-                     f"({off.mean():.1%} of vertices off 1), renormalised")
-
     swap = Y_UP_TO_Z_UP
     world = swap @ rest[mesh.node]
     vertices = transform_points(world, mesh.vertices)
-    weights = _fill_unweighted(vertices, raw, had_weight)
-    weights /= weights.sum(axis=1, keepdims=True)
+    weights, had_weight, notes = normalised_weights(
+        vertices, raw, empty_message=f"{path}: its BONE chunks give no vertex a positive weight")
 
     parents = np.array([_bone_parent(scene, node, bones) for node in bones], dtype=np.int64)
     bone_rest = swap @ rest[bones]  # (B,4,4) bone frames in z-up space
@@ -163,7 +156,7 @@ def load_b3d_character(path, *, relative_path=None, frames=FRAMES):
     pose_world = np.array([swap @ scene.global_matrices(t)[bones] @ rest_inverse @ swap for t in sampled])
     pose_world = pose_world.reshape(len(sampled), n_bones, 4, 4)
 
-    names = _unique([scene.nodes[node].name for node in bones])
+    names = unique_names([scene.nodes[node].name for node in bones])
     return unit_box_character(
         vertices=vertices,
         faces=faces.astype(np.int64),
@@ -209,7 +202,8 @@ def build(root, cache_dir, *, seed=0, limit=None, log=print):
         entry = {"id": relative_path, "source": SOURCE, "generated": GENERATED, "licence": licence,
                  "attribution": authors}
         if licence is None:
-            entries.append(_failed(entry, "not in minetest.FILES: its licence has not been checked; add it"))
+            reason = "not in minetest.FILES: its licence has not been checked; add it"
+            entries.append(failed_entry(entry, reason))
             log(f"[{number}] {relative_path}: failed (licence unknown)")
             continue
         sha256 = source_hash(root / relative_path)
@@ -224,7 +218,7 @@ def build(root, cache_dir, *, seed=0, limit=None, log=print):
                 state = "built"
                 save_character(character, cache_dir / cache_file)
         except ValueError as error:
-            entries.append(_failed(entry, str(error)))
+            entries.append(failed_entry(entry, str(error)))
             log(f"[{number}] {relative_path}: failed: {error}")
             continue
         deform_names = [character.bone_names[b] for b in character.deform_bones()]
@@ -237,12 +231,6 @@ def build(root, cache_dir, *, seed=0, limit=None, log=print):
         log(f"[{number}] {relative_path}: {state} "
             f"({character.n_vertices} vertices, {character.n_bones} bones)")
     return entries
-
-
-def _failed(entry, reason):
-    """Index entry of a character that could not be built."""
-    return {**entry, "status": "failed", "cache_file": None, "family": None, "humanoid": False,
-            "reason": reason}
 
 
 def _conjugate_rotations(scene):
@@ -280,18 +268,6 @@ def _bone_length(heads, parents, vertices):
     return 0.05 * float(np.ptp(vertices, axis=0).max())
 
 
-def _fill_unweighted(vertices, weights, had_weight):
-    """Rows of vertices without weight copy the nearest weighted vertex (one mesh: one part)."""
-    missing = np.flatnonzero(~had_weight)
-    if len(missing) == 0:
-        return weights.copy()
-    filled = weights.copy()
-    donors = np.flatnonzero(had_weight)
-    _, nearest = cKDTree(vertices[donors]).query(vertices[missing])
-    filled[missing] = weights[donors[nearest]]
-    return filled
-
-
 def _sample_frames(scene, frames):
     """(sampled whole frames (K,) float64, action name): evenly spread over the keyed frame range."""
     keyed = scene.key_frame_range()
@@ -299,13 +275,3 @@ def _sample_frames(scene, frames):
         return np.zeros(0), "timeline"
     first, last = keyed
     return np.unique(np.linspace(first, last, frames).round()), "timeline"
-
-
-def _unique(names):
-    """Names made unique by appending .001, .002 to repeats (Blender's rule)."""
-    seen, result = {}, []
-    for name in names:
-        count = seen.get(name, 0)
-        seen[name] = count + 1
-        result.append(name if count == 0 else f"{name}.{count:03d}")
-    return result

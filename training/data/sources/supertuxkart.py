@@ -50,7 +50,7 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 
-from training.data.build import summary
+from training.data.build import summary, unique_names
 from training.data.character import (
     derive_tails,
     load_character,
@@ -333,7 +333,7 @@ def load_spm_character(path, *, relative_path=None, actions=None, frames_per_act
     faces = np.concatenate(triangles).astype(np.int64)
     part_ids = np.concatenate(part_ids)
     joints, raw_weights = np.concatenate(joints), np.concatenate(raw_weights)
-    part_names = _unique([f"{m}:{spm.materials[m][0] or 'untextured'}" for m in materials])
+    part_names = unique_names([f"{m}:{spm.materials[m][0] or 'untextured'}" for m in materials])
 
     # bones: all joints of all armatures
     bone_names, parents, rest, importer_deform, used_to_bone = [], [], [], [], []
@@ -346,7 +346,7 @@ def load_spm_character(path, *, relative_path=None, actions=None, frames_per_act
         used_to_bone += [first + j for j in range(armature.n_used)]
     if len(set(bone_names)) < len(bone_names):
         notes.append("joint names repeat across armatures: repeats renamed .001, .002")
-    bone_names = _unique(bone_names)
+    bone_names = unique_names(bone_names)
     parents = np.array(parents, dtype=np.int64)
     rest = np.concatenate(rest)
     n_bones = len(bone_names)
@@ -489,16 +489,6 @@ def _bone_length(heads, parents, vertices):
     distances = np.linalg.norm(heads[linked] - heads[parents[linked]], axis=1)
     distances = distances[distances > 0]
     return float(np.median(distances)) if len(distances) else 0.05 * float(np.ptp(vertices, axis=0).max())
-
-
-def _unique(names):
-    """Names made unique by appending .001, .002 to repeats (Blender's rule)."""
-    seen, result = {}, []
-    for name in names:
-        count = seen.get(name, 0)
-        seen[name] = count + 1
-        result.append(name if count == 0 else f"{name}.{count:03d}")
-    return result
 
 
 # ---------------------------------------------------------------------------------------------------
