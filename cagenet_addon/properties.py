@@ -168,10 +168,10 @@ class CAGENET_PG_settings(bpy.types.PropertyGroup):
     )
     rigid_parts: BoolProperty(
         name="Rigid Parts",
-        description="Every separate piece that is small (a helmet, a buckle, an eye) or already mostly on "
-        "one bone (a sword, a robot's plate) follows that bone alone, as an artist would weight it. "
-        "Clothes, long hair and bodies span joints and stay smooth. Pieces are found after merging "
-        "vertices that share a position",
+        description="Every separate piece that is tiny (an eye, a tooth), small and leaning on one bone (a "
+        "helmet, a buckle) or already mostly on one bone (a sword, a robot's plate) follows that bone "
+        "alone, as an artist would weight it. Clothes, long hair, bodies and one-piece hands span joints "
+        "and stay smooth. Pieces are found after merging vertices that share a position",
         default=SkinSettings.rigid_parts,
     )
     normalise: BoolProperty(
