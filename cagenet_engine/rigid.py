@@ -10,7 +10,7 @@ bone, and gives every vertex of a rigid piece that bone alone.
 How a piece is judged: it is rigid when the bone that carries most of its predicted weight carries at
 least RIGID_SHARE of it (`dominant_share`, area-weighted: a robot's forearm plate, a sheath, a spear), or
 when it is small (its bounding box's longest side at most RIGID_EXTENT of the mesh's: a helmet, a buckle,
-a short haircut, too small to bend) and its dominant bone carries at least RIGID_SMALL_SHARE, or when it
+a short haircut) and its dominant bone carries at least RIGID_SMALL_SHARE, or when it
 is tiny (at most RIGID_TINY_EXTENT: an eye, a tooth) whatever its share. A hand of one piece is small
 but holds the finger joints: bone heat spreads it over them (a share near 1/3 on Red Eclipse's drone),
 and made rigid on one finger bone it cost the drone L1 0.534 -> 0.762; a small piece needs a share of
@@ -52,6 +52,7 @@ RIGID_SHARE = 0.7
 # A piece whose bounding box's longest side is at most this share of the mesh's is small (a helmet, a
 # buckle, a short haircut) and rigid when its dominant bone carries at least RIGID_SMALL_SHARE.
 RIGID_EXTENT = 0.15
+# The dominant share a small piece needs: a one-piece hand is small but spread over its finger joints.
 RIGID_SMALL_SHARE = 0.4
 # A piece at most this share of the mesh's longest side is tiny (an eye, a tooth): rigid whatever its share.
 RIGID_TINY_EXTENT = 0.05
@@ -258,7 +259,7 @@ def rigid_part_weights(
     face_count = np.bincount(pieces[F[:, 0]], minlength=n_pieces) if len(F) else np.zeros(n_pieces, int)
     extents = _piece_extents(V, pieces, n_pieces)
     eligible = (face_count >= min_faces) & (area_share <= max_area)
-    small = (extents <= extent) & ((piece_share >= small_share) | (extents <= tiny_extent))
+    small = ((extents <= extent) & (piece_share >= small_share)) | (extents <= tiny_extent)
     rigid = eligible & ((piece_share >= share) | small)
     out = W.astype(np.float32)
     on_rigid = rigid[pieces]

@@ -43,7 +43,8 @@ def main(argv=None):
     parser.add_argument(
         "--max-area", type=float, default=RIGID_MAX_AREA, help="largest area share made rigid"
     )
-    parser.add_argument("--extent", type=float, default=RIGID_EXTENT, help="pieces this small are rigid")
+    parser.add_argument("--extent", type=float, default=RIGID_EXTENT,
+                        help="pieces this small are rigid when their share reaches the small-piece share")
     args = parser.parse_args(argv)
     shares = [float(s) for s in args.shares.split(",")]
     characters, split = split_characters(args.cache, args.split, args.subset)

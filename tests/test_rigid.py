@@ -85,7 +85,7 @@ def test_a_prop_mostly_on_one_bone_follows_it_alone_and_the_body_keeps_its_weigh
     even = W.copy()
     even[on_prop] = [0.34, 0.33, 0.33]
     np.testing.assert_allclose(rigid_part_weights(V, F, even), even, rtol=1e-6)
-    for option in ({"small_share": 0.0}, {"tiny_extent": 0.15}):  # a tiny piece (an eye): any share
+    for option in ({"small_share": 0.0}, {"tiny_extent": 0.15}, {"tiny_extent": 0.15, "extent": 0.0}):
         _, info = rigid_part_weights(V, F, even, return_pieces=True, **option)
         assert info["rigid"].tolist() == [False, True]
     # Allowing pieces of any size makes the concentrated body rigid as well.

@@ -208,6 +208,25 @@ def test_iqm_errors_say_what_is_wrong(tmp_path):
     struct.pack_into("<I", broken, 16 + 4 * 14, len(broken))  # ofs_joints
     with pytest.raises(IQMFormatError, match="joints .* lies outside"):
         read_iqm(_write(tmp_path, "f.iqm", bytes(broken)))
+    # a blend index past the joints: refused where it carries weight, ignored in an unweighted slot
+    text, at = _text("m", "root")
+
+    def blended(indexes, weights):
+        return _iqm(text=text, meshes=[(at["m"], 0, 0, 4, 0, 4)], num_vertexes=4, triangles=TETRAHEDRON,
+                    arrays=[(iqm.POSITION, 7, 3, POSITIONS[:4]), (iqm.BLENDINDEXES, 1, 4, indexes),
+                            (iqm.BLENDWEIGHTS, 1, 4, weights)],
+                    joints=[(at["root"], -1, ROOT_CHANNELS)])
+
+    stray = [(0, 9, 0, 0)] * 4
+    assert read_iqm(_write(tmp_path, "g.iqm", blended(stray, [(255, 0, 0, 0)] * 4))).skin_weights().tolist() \
+        == [[1.0]] * 4
+    with pytest.raises(IQMFormatError, match="weighted blend index names joint 9 of 1"):
+        read_iqm(_write(tmp_path, "h.iqm", blended(stray, [(200, 55, 0, 0)] * 4)))
+    # a mesh with no joints is no skinned model
+    bare = _iqm(text=text, meshes=[(at["m"], 0, 0, 4, 0, 4)], num_vertexes=4, triangles=TETRAHEDRON,
+                arrays=[(iqm.POSITION, 7, 3, POSITIONS[:4])])
+    with pytest.raises(IQMFormatError, match="no joints"):
+        read_iqm(_write(tmp_path, "i.iqm", bare)).skin_weights()
 
 
 # ---------------------------------------------------------------------------------------------- MD5
@@ -318,6 +337,8 @@ def test_md5_errors_say_what_is_wrong(tmp_path):
         read_md5mesh(_write(tmp_path, "c.md5mesh", MD5MESH.replace("tri 3 1 2 3", "tri 3 1 2 4")))
     with pytest.raises(MD5FormatError, match="ends too early"):
         read_md5anim(_write(tmp_path, "d.md5anim", MD5ANIM[:MD5ANIM.index("frame 1")] + "frame 1 {"))
+    with pytest.raises(MD5FormatError, match="'child' animates components from 1 on, past the 1"):
+        read_md5anim(_write(tmp_path, "e.md5anim", MD5ANIM.replace('"child" 0 4 0', '"child" 0 4 1')))
 
 
 # --------------------------------------------------------------------------------------- the source

@@ -192,10 +192,6 @@ def main(argv=None):
     print(f"{n_ok} of {len(index)} characters loaded into {args.cache}", flush=True)
 
 
-if __name__ == "__main__":
-    main()
-
-
 def failed_entry(entry, reason):
     """The index entry (`training.data.sources`) of a character that could not be built: `entry` with
     status "failed", no cache file or family, not humanoid, and `reason`."""
@@ -241,3 +237,7 @@ def normalised_weights(vertices, raw, *, empty_message):
         weights[missing] = raw[donors[nearest]]
     weights /= weights.sum(axis=1, keepdims=True)
     return weights, had_weight, notes
+
+
+if __name__ == "__main__":
+    main()

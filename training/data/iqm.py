@@ -81,7 +81,10 @@ class IQMFile:
         return global_matrices(self.joint_local, self.joint_parents)
 
     def skin_weights(self):
-        """(n,J) float64 weights summed per vertex and joint from the blend arrays (raw sums)."""
+        """(n,J) float64 weights summed per vertex and joint from the blend arrays (raw sums).
+        Raises IQMFormatError when the file has vertices but no joints to weight them to."""
+        if len(self.positions) and not len(self.joint_names):
+            raise IQMFormatError("the IQM file has a mesh but no joints: it is not a skinned model")
         weights = np.zeros((len(self.positions), len(self.joint_names)))
         rows = np.repeat(np.arange(len(self.positions)), self.blend_indexes.shape[1])
         np.add.at(weights, (rows, self.blend_indexes.ravel()), self.blend_weights.ravel())
@@ -174,9 +177,11 @@ def read_iqm(path):
         blend_indexes = arrays[BLENDINDEXES][0].astype(np.int64)
         weights, fmt = arrays[BLENDWEIGHTS]
         blend_weights = weights.astype(np.float64) / (255.0 if fmt == 1 else 1.0)
-        if len(blend_indexes) and (blend_indexes.max() >= max(num_joints, 1)) and blend_weights.any():
-            raise IQMFormatError(f"{path}: a blend index names joint {blend_indexes.max()} of {num_joints}")
-        blend_indexes = np.minimum(blend_indexes, max(num_joints - 1, 0))
+        named = blend_weights > 0
+        if (blend_indexes[named] >= num_joints).any():
+            raise IQMFormatError(f"{path}: a weighted blend index names joint "
+                                 f"{blend_indexes[named].max()} of {num_joints}")
+        blend_indexes = np.where(named, blend_indexes, 0)  # unweighted slots may hold anything
     else:
         blend_indexes = np.zeros((num_vertexes, 1), dtype=np.int64)
         blend_weights = np.zeros((num_vertexes, 1))

@@ -271,8 +271,12 @@ def read_md5anim(path):
     if len(parents) and (parents >= np.arange(len(parents))).any():
         raise MD5FormatError(f"{path}: a joint's parent does not come before it")
     local = np.tile(np.array(base, dtype=np.float64).reshape(1, n_joints, 6), (n_frames, 1, 1))
-    for joint, (_name, _parent, flags, first) in enumerate(hierarchy):
+    n_components = counts.get("numAnimatedComponents", 0)
+    for joint, (name, _parent, flags, first) in enumerate(hierarchy):
         column = first
+        if first < 0 or first + bin(flags & 63).count("1") > n_components:
+            raise MD5FormatError(f"{path}: joint {name!r} animates components from {first} on, past the "
+                                 f"{n_components} each frame holds")
         for component in range(6):
             if flags & (1 << component):
                 local[:, joint, component] = [frames[f][column] for f in range(n_frames)]

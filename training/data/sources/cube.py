@@ -14,7 +14,8 @@ so `training.data.iqm` and `training.data.md5` parse them and this module turns 
   attachment joints and carry no weight); heads at the joints' bind positions, imported tails along
   each joint's y axis (how Blender's exporters orient them), tails by the child rule;
 - animations: each action is a file of its own (`anims`), sampled at `FRAMES_PER_ACTION` frames evenly
-  over its range, at most `MAX_ACTIONS` actions evenly spread over the sorted file names; the
+  over its range, at most `MAX_ACTIONS` actions evenly spread over them sorted by action name (a name
+  two files share gets .001, Blender's rule); the
   skinning matrices are posed_global(t) @ bind_global^-1. An action file whose joints do not match
   the model's names and count is skipped with a note.
 
@@ -48,7 +49,7 @@ SOURCE = "cube"
 SOURCE_FOLDER = "cube"
 GENERATED = False
 # Bumped whenever this module's output changes, so stale cache files are rebuilt.
-BUILDER_VERSION = 1
+BUILDER_VERSION = 2
 MAX_ACTIONS = 8
 FRAMES_PER_ACTION = 4
 
@@ -254,7 +255,7 @@ def model_character(model, *, source, sha256, notes=(), max_actions=MAX_ACTIONS,
         pose_matrices=np.array(poses).reshape(-1, n_bones, 4, 4),
         pose_action=np.array(pose_action, dtype=np.int64),
         pose_frame=np.array(pose_frame, dtype=np.float64),
-        action_names=[name for name, _ in actions],
+        action_names=unique_names([name for name, _ in actions]),
         meta={
             "source": source,
             "sha256": sha256,
