@@ -20,6 +20,8 @@ from cagenet_engine.rigid import (
     RIGID_EXTENT,
     RIGID_MAX_AREA,
     RIGID_MIN_FACES,
+    RIGID_SMALL_SHARE,
+    RIGID_TINY_EXTENT,
     dominant_share,
     mesh_pieces,
     rigid_part_weights,
@@ -45,6 +47,10 @@ def main(argv=None):
     )
     parser.add_argument("--extent", type=float, default=RIGID_EXTENT,
                         help="pieces this small are rigid when their share reaches the small-piece share")
+    parser.add_argument("--small-share", type=float, default=RIGID_SMALL_SHARE,
+                        help="the share a small piece needs (0: any, the rule before 2026-12-25)")
+    parser.add_argument("--tiny-extent", type=float, default=RIGID_TINY_EXTENT,
+                        help="pieces this small are rigid whatever their share")
     args = parser.parse_args(argv)
     shares = [float(s) for s in args.shares.split(",")]
     characters, split = split_characters(args.cache, args.split, args.subset)
@@ -80,6 +86,8 @@ def main(argv=None):
                 share=share,
                 max_area=args.max_area,
                 extent=args.extent,
+                small_share=args.small_share,
+                tiny_extent=args.tiny_extent,
                 return_pieces=True,
             )
             m = metrics.skinning_metrics(rigid, target)
