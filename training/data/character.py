@@ -215,6 +215,20 @@ def signed_volume(vertices, faces):
 TAILS = ("child", "imported")
 
 
+def y_axis_tails(frames, parents, vertices):
+    """(B,3) float64 tails as Blender's importers guess them for formats that store none: from each
+    bone frame's (B,4,4) head along its unit y axis, as long as the median distance between a bone's
+    head and its parent's (5% of the mesh's longest side when no bone lies apart from its parent)."""
+    frames = np.asarray(frames, dtype=np.float64)
+    heads, axes = frames[:, :3, 3], frames[:, :3, 1]
+    axes = axes / np.maximum(np.linalg.norm(axes, axis=1, keepdims=True), 1e-12)
+    linked = np.asarray(parents) >= 0
+    distances = np.linalg.norm(heads[linked] - heads[np.asarray(parents)[linked]], axis=1)
+    distances = distances[distances > 0]
+    length = float(np.median(distances)) if len(distances) else 0.05 * float(np.ptp(vertices, axis=0).max())
+    return heads + axes * length
+
+
 def derive_tails(heads, tails_imported, parents, min_length=1e-6):
     """Bone tails by the child rule: the engine's `chain_tails` (one child: its head; several: the head
     plus the mean offset of theirs; a leaf continues its parent). Returns tails (B,3) float64 and derived

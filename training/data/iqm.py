@@ -33,6 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
+from training.data.pmd import transform_matrices
+
 MAGIC = b"INTERQUAKEMODEL\x00"
 VERSION = 2
 _HEADER = struct.Struct("<16s27I")
@@ -94,18 +96,9 @@ class IQMFile:
 def local_matrices(channels):
     """(...,4,4) T @ R @ S from (...,10) channels (translate xyz, unit-normalised quaternion xyzw, scale)."""
     channels = np.asarray(channels, dtype=np.float64)
-    q = channels[..., 3:7]
-    q = q / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), 1e-12)
-    x, y, z, w = np.moveaxis(q, -1, 0)
-    rotation = np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
-    matrices = np.zeros(channels.shape[:-1] + (4, 4))
-    matrices[..., :3, :3] = rotation * channels[..., None, 7:10]
-    matrices[..., :3, 3] = channels[..., 0:3]
-    matrices[..., 3, 3] = 1.0
+    matrices = transform_matrices(channels[..., 0:3], channels[..., 3:7])
+    matrices = matrices.reshape(channels.shape[:-1] + (4, 4))
+    matrices[..., :3, :3] *= channels[..., None, 7:10]
     return matrices
 
 

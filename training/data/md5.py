@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from training.data.pmd import quaternion_matrices, transform_matrices
+
 
 class MD5FormatError(ValueError):
     """The text is not a well-formed MD5 version 10 file (the message says what is wrong)."""
@@ -65,25 +67,9 @@ def quaternion_w(xyz):
     return np.concatenate([xyz, w], axis=-1)
 
 
-def rotation_matrices(q):
-    """(...,3,3) rotation matrices of (...,4) quaternions (x,y,z,w), normalised first."""
-    q = np.asarray(q, dtype=np.float64)
-    q = q / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), 1e-12)
-    x, y, z, w = np.moveaxis(q, -1, 0)
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
-
-
 def _matrices(positions, quaternions):
-    """(...,4,4) rigid matrices from (...,3) positions and (...,4) quaternions."""
-    matrices = np.zeros(np.shape(positions)[:-1] + (4, 4))
-    matrices[..., :3, :3] = rotation_matrices(quaternions)
-    matrices[..., :3, 3] = positions
-    matrices[..., 3, 3] = 1.0
-    return matrices
+    """(...,4,4) rigid matrices from (...,3) positions and (...,4) quaternions (x,y,z,w)."""
+    return transform_matrices(positions, quaternions).reshape(np.shape(positions)[:-1] + (4, 4))
 
 
 def _tokens(path):
@@ -166,7 +152,7 @@ def read_md5mesh(path):
         raise MD5FormatError(f"{path}: a joint's parent does not come before it")
     joint_q = quaternion_w(np.array(quaternions, dtype=np.float64).reshape(-1, 3))
     joint_p = np.array(positions, dtype=np.float64).reshape(-1, 3)
-    rotations = rotation_matrices(joint_q)
+    rotations = quaternion_matrices(joint_q)
     all_positions, all_triangles, vertex_mesh, all_weights, offset = [], [], [], [], 0
     for number, (_shader, verts, tris, weights) in enumerate(meshes):
         n = len(verts)

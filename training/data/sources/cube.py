@@ -40,6 +40,7 @@ from training.data.character import (
     signed_volume,
     source_hash,
     unit_box_character,
+    y_axis_tails,
 )
 from training.data.iqm import IQMFormatError, global_matrices, read_iqm
 from training.data.md5 import MD5FormatError, MD5Mesh, read_md5anim, read_md5mesh
@@ -209,20 +210,12 @@ def model_character(model, *, source, sha256, notes=(), max_actions=MAX_ACTIONS,
     notes += weight_notes
 
     faces = np.asarray(model.triangles, dtype=np.int64)
-    used = np.unique(faces)
     flipped = bool(signed_volume(model.positions, faces) < 0)
     if flipped:
         faces = faces[:, ::-1].copy()
     parents = np.asarray(model.joint_parents, dtype=np.int64)
     heads = model.bind[:, :3, 3]
-    axes = model.bind[:, :3, 1]
-    axes = axes / np.maximum(np.linalg.norm(axes, axis=1, keepdims=True), 1e-12)
-    linked = parents >= 0
-    lengths = np.linalg.norm(heads[linked] - heads[parents[linked]], axis=1) if linked.any() else np.zeros(0)
-    lengths = lengths[lengths > 0]
-    size = float(np.ptp(model.positions[used], axis=0).max())
-    length = float(np.median(lengths)) if len(lengths) else 0.05 * size
-    tails_imported = heads + axes * length
+    tails_imported = y_axis_tails(model.bind, parents, model.positions)
     tails, tail_derived = derive_tails(heads, tails_imported, parents)
 
     actions = sorted(model.actions, key=lambda action: action[0])

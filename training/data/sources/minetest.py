@@ -49,6 +49,7 @@ from training.data.character import (
     source_hash,
     transform_points,
     unit_box_character,
+    y_axis_tails,
 )
 from training.data.seglabels import character_labels
 from training.data.split import family_of
@@ -146,7 +147,7 @@ def load_b3d_character(path, *, relative_path=None, frames=FRAMES):
     parents = np.array([_bone_parent(scene, node, bones) for node in bones], dtype=np.int64)
     bone_rest = swap @ rest[bones]  # (B,4,4) bone frames in z-up space
     heads = bone_rest[:, :3, 3]
-    tails_imported = heads + _bone_axes(bone_rest) * _bone_length(heads, parents, vertices)
+    tails_imported = y_axis_tails(bone_rest, parents, vertices)
     tails, tail_derived = derive_tails(heads, tails_imported, parents)
 
     faces = mesh.triangles[:, ::-1].copy()  # the swap is a reflection: it turns the winding inside out
@@ -249,23 +250,6 @@ def _bone_parent(scene, node, bones):
     while parent >= 0 and parent not in position:
         parent = scene.nodes[parent].parent
     return position.get(parent, -1)
-
-
-def _bone_axes(bone_frames):
-    """(B,3) unit y axes of bone frames (B,4,4): the direction exporters from Blender point bones in."""
-    axes = bone_frames[:, :3, 1]
-    return axes / np.maximum(np.linalg.norm(axes, axis=1, keepdims=True), 1e-12)
-
-
-def _bone_length(heads, parents, vertices):
-    """Length of the importer-style tail guess: median parent-child head distance, else 5% of the mesh."""
-    linked = parents >= 0
-    if linked.any():
-        distances = np.linalg.norm(heads[linked] - heads[parents[linked]], axis=1)
-        distances = distances[distances > 0]
-        if len(distances):
-            return float(np.median(distances))
-    return 0.05 * float(np.ptp(vertices, axis=0).max())
 
 
 def _sample_frames(scene, frames):

@@ -57,6 +57,7 @@ from training.data.character import (
     save_character,
     source_hash,
     unit_box_character,
+    y_axis_tails,
 )
 from training.data.seglabels import character_labels
 from training.data.spm import read_spm
@@ -372,8 +373,7 @@ def load_spm_character(path, *, relative_path=None, actions=None, frames_per_act
     weights /= weights.sum(axis=1, keepdims=True)
 
     heads_world = rest[:, :3, 3].copy()
-    axes = rest[:, :3, 1] / np.maximum(np.linalg.norm(rest[:, :3, 1], axis=1, keepdims=True), 1e-12)
-    tails_world = heads_world + axes * _bone_length(heads_world, parents, vertices)
+    tails_world = y_axis_tails(rest, parents, vertices)
     tails_derived, tail_derived = derive_tails(heads_world, tails_world, parents)
 
     if root_bone is not None:
@@ -480,15 +480,6 @@ def _subtree_size(parents, bone):
         size += len(frontier)
         frontier = [b for b in range(len(parents)) if parents[b] in frontier]
     return size
-
-
-def _bone_length(heads, parents, vertices):
-    """Length of the tail guess along the joint's y axis: median parent-child head distance, else 5%
-    of the mesh size."""
-    linked = parents >= 0
-    distances = np.linalg.norm(heads[linked] - heads[parents[linked]], axis=1)
-    distances = distances[distances > 0]
-    return float(np.median(distances)) if len(distances) else 0.05 * float(np.ptp(vertices, axis=0).max())
 
 
 # ---------------------------------------------------------------------------------------------------
